@@ -76,7 +76,6 @@ def shoot(
     s0 = obs.repeat_interleave(N, dim=0)  # (M, S), rows b*N .. b*N + N-1 belong to env b
     state = model.reset(s0)  # (M, Z)
     s = s0.to(th.float32)  # (M, S)
-    alive = th.ones(B * N, device=obs.device)  # (M,)
     mean_row = th.zeros(B, N, 1, dtype=th.bool, device=obs.device)
     mean_row[:, 0] = include_mean
     mean_row = mean_row.reshape(B * N, 1)  # (M, 1)
@@ -90,24 +89,25 @@ def shoot(
             policy_mean = mean.reshape(B, N, -1)[:, 0]  # (B, A)
         q = value_fn(s, a)  # (M,)
         out = model.step(state, a, generator)
-        steps.append((s, a, out.obs, out.reward, q, out.terminated, alive))
-        alive = alive * (~out.terminated).to(alive.dtype)
+        steps.append((s, a, out.obs, out.reward, q, out.terminated))
         s, state = out.obs, out.state
 
-    obs_t, act_t, next_t, rew_t, q_t, term_t, alive_t = (
+    obs_t, act_t, next_t, rew_t, q_t, term_t = (
         th.stack(x).reshape(horizon + 1, B, N, *x[0].shape[1:]) for x in zip(*steps, strict=True)
     )
+    # alive_t[t] = 1 while none of steps 0..t-1 terminated
+    alive_t = th.cat([th.ones_like(rew_t[:1]), (~term_t[:-1]).to(rew_t.dtype).cumprod(dim=0)])  # (H+1, B, N)
     # Checked once on the stacked rollout rather than inside the loop: fewer, larger ops.
     finite = th.isfinite(next_t).all(-1) & th.isfinite(act_t).all(-1) & th.isfinite(rew_t) & th.isfinite(q_t)
     ok_t = (alive_t > 0) & finite  # (H+1, B, N)
     # A candidate is invalid if any step of its live part is non-finite; dead steps do not matter.
     valid = (ok_t | (alive_t == 0)).all(dim=0)  # (B, N)
-    rewards = th.where(ok_t, rew_t, th.zeros_like(rew_t))  # (H+1, B, N)
-    q_values = th.where(ok_t, q_t, th.zeros_like(q_t))  # (H+1, B, N)
+    rewards = th.where(ok_t, rew_t, 0.0)  # (H+1, B, N)
+    q_values = th.where(ok_t, q_t, 0.0)  # (H+1, B, N)
     # Scorers take (..., H+1): move time last.
     scores = scorer(rewards.permute(1, 2, 0), q_values.permute(1, 2, 0), alive_t.permute(1, 2, 0), gamma)  # (B, N)
     valid = valid & th.isfinite(scores)
-    scores = th.where(valid, scores, th.full_like(scores, -th.inf))
+    scores = th.where(valid, scores, -th.inf)
     best = scores.argmax(dim=1)  # (B,)
     fallback = ~valid.any(dim=1)  # (B,)
     chosen = act_t[0].gather(1, best.view(B, 1, 1).expand(B, 1, act_t.shape[-1])).squeeze(1)  # (B, A)

@@ -77,25 +77,52 @@ def test_fit_skips_non_finite_transitions():
     assert all(th.isfinite(p).all() for p in model.ensemble.parameters())
 
 
+def _replayed_sample(ens, obs, act, seed):
+    """What sample() must return, from each row's chosen elite run through the full (unfolded) forward pass."""
+    M, K = obs.shape[0], len(ens.elites)
+    per = -(-M // K)
+    with th.no_grad():
+        mean, logvar = ens(th.cat([obs, act], 1).unsqueeze(0).expand(ens.n_members, -1, -1))
+    # Replay the generator's draws: the slot permutation, then the Gaussian noise.
+    gen = th.Generator().manual_seed(seed)
+    member = ens.elites[th.randperm(K * per, generator=gen)[:M] // per]
+    noise = th.randn(M, ens.obs_dim + 1, generator=gen)
+    rows = th.arange(M)
+    return (mean[member, rows] + (0.5 * logvar[member, rows]).exp() * noise) * ens.out_std + ens.out_mean
+
+
 def test_stratified_ts1_uses_the_elites_exactly():
     """sample() must equal running the chosen elite's own network on each row, and follow weight changes."""
     th.manual_seed(0)
     ens = ProbabilisticEnsemble(3, 2, n_members=4, n_elites=2, hidden_size=8, n_layers=2)
     ens.elites.copy_(th.tensor([3, 1]))
+    # Non-trivial normalisers: sampling folds them into the cached elite weights.
+    ens.in_mean.copy_(th.randn(5))
+    ens.in_std.copy_(th.rand(5) + 0.5)
+    ens.out_mean.copy_(th.randn(4))
+    ens.out_std.copy_(th.rand(4) + 0.5)
     obs, act = th.randn(7, 3), th.randn(7, 2)
     for _ in range(2):
         delta, reward = ens.sample(obs, act, th.Generator().manual_seed(5))
-        mean, logvar = ens(th.cat([obs, act], 1).unsqueeze(0).expand(4, -1, -1))
-        # Replay the generator's draws: the slot permutation, then the Gaussian noise.
-        gen = th.Generator().manual_seed(5)
-        slots = th.randperm(2 * 4, generator=gen)[:7]
-        member = ens.elites[slots // 4]
-        noise = th.randn(7, 4, generator=gen)
-        rows = th.arange(7)
-        expected = (mean[member, rows] + (0.5 * logvar[member, rows]).exp() * noise) * ens.out_std + ens.out_mean
-        assert th.allclose(delta, expected[:, :3], atol=1e-6) and th.allclose(reward, expected[:, 3], atol=1e-6)
-        with th.no_grad():  # an in-place weight change must reach the cached elite weights
+        expected = _replayed_sample(ens, obs, act, 5)
+        assert th.allclose(delta, expected[:, :3], atol=1e-5) and th.allclose(reward, expected[:, 3], atol=1e-5)
+        with th.no_grad():  # in-place changes of weights and normalisers must reach the cached elite weights
             ens.hidden[0].weight.add_(0.5)
+            ens.in_std.mul_(2.0)
+            ens.out_mean.add_(1.0)
+
+
+def test_sampling_follows_every_refit():
+    """The optimizer (fused Adam where torch has it) must not leave the cached elite weights stale."""
+    rng = np.random.default_rng(3)
+    model = EnsembleDynamics(3, 2, never_terminates, n_members=3, n_elites=2, hidden_size=16, n_layers=2, max_epochs=3)
+    obs, act = th.randn(9, 3), th.randn(9, 2)
+    for _ in range(3):
+        model.fit_arrays(*linear_system(400, rng))
+        with th.inference_mode():
+            delta, reward = model.ensemble.sample(obs, act, th.Generator().manual_seed(1))
+        expected = _replayed_sample(model.ensemble, obs, act, 1)
+        assert th.allclose(delta, expected[:, :3], atol=1e-5) and th.allclose(reward, expected[:, 3], atol=1e-5)
 
 
 def test_constant_columns_are_not_blown_up_by_normalisation():

@@ -2,6 +2,7 @@ import json
 import math
 
 from sb3_vsmbrl.benchmark.speed import main
+from sb3_vsmbrl.optim import fused_adam_supported
 
 
 def test_speed_benchmark_writes_finite_figures(tmp_path):
@@ -12,8 +13,11 @@ def test_speed_benchmark_writes_finite_figures(tmp_path):
     assert {(r["n_envs"], r["N"], r["H"]) for r in result["latency"]} == {(e, n, 1) for e in (1, 2) for n in (1, 4)}
     assert all(math.isfinite(r["ms"]) and r["ms"] > 0 for r in result["latency"])
     tp = result["throughput"]
-    assert set(tp["median_steps_per_s"]) == {"sac", "vsmbrl_ensemble"}
+    fused = fused_adam_supported("cpu")
+    assert set(tp["median_steps_per_s"]) == {"sac", "vsmbrl_ensemble"} | ({"sac_fused_adam"} if fused else set())
     assert math.isfinite(tp["ratio_to_sac"]["vsmbrl_ensemble"]) and tp["ratio_to_sac"]["vsmbrl_ensemble"] > 0
+    if fused:
+        assert math.isfinite(tp["ratio_to_sac_fused_adam"]["vsmbrl_ensemble"])
     assert set(tp["breakdown_ms"]["vsmbrl_ensemble"]) == {
         "sac_update",
         "imagined_critic_updates",

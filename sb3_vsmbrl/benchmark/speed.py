@@ -26,6 +26,7 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_vsmbrl import VSMBRL
+from sb3_vsmbrl.optim import fused_adam_supported
 
 PAPER: dict[str, Any] = dict(
     batch_size=256, learning_rate=3e-4, gamma=0.99, tau=0.002, policy_kwargs=dict(net_arch=[256, 256])
@@ -51,6 +52,11 @@ def throughput(
     """Per-block env-steps/s of SAC and of VSMBRL (N=4, H=4) with each on-board model, alternating blocks."""
     start = dict(learning_starts=warmup // 2, **PAPER)
     models: dict[str, Any] = {"sac": SAC("MlpPolicy", make_vec_env(env_id, seed=seed), seed=seed, device=device, **start)}
+    if fused_adam_supported(device):
+        # SAC with the same fused Adam VSMBRL uses: the ratio against it isolates what planning and imagined
+        # training cost, apart from the optimizer kernel.
+        fused = {**start, "policy_kwargs": {**PAPER["policy_kwargs"], "optimizer_kwargs": dict(fused=True)}}
+        models["sac_fused_adam"] = SAC("MlpPolicy", make_vec_env(env_id, seed=seed), seed=seed, device=device, **fused)
     for name in dynamics:
         models[f"vsmbrl_{name}"] = VSMBRL(
             "MlpPolicy",
@@ -83,6 +89,11 @@ def throughput(
         "steps_per_s": rates,
         "median_steps_per_s": medians,
         "ratio_to_sac": {name: medians[name] / medians["sac"] for name in medians if name != "sac"},
+        "ratio_to_sac_fused_adam": (
+            {name: medians[name] / medians["sac_fused_adam"] for name in medians if name.startswith("vsmbrl")}
+            if "sac_fused_adam" in medians
+            else {}
+        ),
     }
 
 
@@ -142,12 +153,14 @@ def markdown(result: dict[str, Any]) -> str:
         lines += [
             f"**Throughput on {tp['env_id']}** (median of {tp['n_blocks']} alternating blocks of {tp['block']} env steps)",
             "",
-            "| method | env-steps/s | ratio to SAC |",
-            "|---|---|---|",
+            "| method | env-steps/s | ratio to SAC | ratio to SAC with fused Adam |",
+            "|---|---|---|---|",
         ]
+        fused = tp.get("ratio_to_sac_fused_adam", {})
         for name, rate in tp["median_steps_per_s"].items():
             ratio = "1.00" if name == "sac" else f"{tp['ratio_to_sac'][name]:.2f}"
-            lines.append(f"| {name} | {rate:.1f} | {ratio} |")
+            ratio_fused = "1.00" if name == "sac_fused_adam" else (f"{fused[name]:.2f}" if name in fused else "")
+            lines.append(f"| {name} | {rate:.1f} | {ratio} | {ratio_fused} |")
         lines.append("")
         for name, parts in tp.get("breakdown_ms", {}).items():
             summary = ", ".join(f"{part} {ms:.2f}" for part, ms in parts.items())

@@ -17,6 +17,7 @@ from torch.nn import functional as F
 
 from sb3_vsmbrl.dynamics.base import ModelStep, OnboardModel
 from sb3_vsmbrl.envs.termination import TerminationFn
+from sb3_vsmbrl.optim import fused_adam_supported
 
 
 class EnsembleLinear(nn.Module):
@@ -73,34 +74,48 @@ class ProbabilisticEnsemble(nn.Module):
         self.register_buffer("out_std", th.ones(out_dim))
         self.register_buffer("elites", th.arange(n_elites))
         self.register_buffer("n_fits", th.zeros((), dtype=th.long))
-        self._elite_cache: tuple[tuple[int, ...], list[tuple[th.Tensor, th.Tensor]]] | None = None
+        self._elite_cache: tuple[tuple[int, ...], tuple[list[tuple[th.Tensor, th.Tensor]], th.Tensor]] | None = None
 
     def forward(self, x: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """(E, M, D) raw inputs -> mean, log-variance, each (E, M, O), in normalised output units."""
         return self._run(x, [(layer.weight, layer.bias) for layer in (*self.hidden, self.head)])
 
-    def _elite_layers(self) -> list[tuple[th.Tensor, th.Tensor]]:
-        """The elites' (weight, bias) of every layer, (K, in, out) and (K, 1, out), copied once per weight change.
+    def _elite_layers(self) -> tuple[list[tuple[th.Tensor, th.Tensor]], th.Tensor]:
+        """The elites' layers for sampling, (K, in, out) weights and (K, 1, out) biases, with the normalisers folded
+        in: the first layer takes raw inputs and the head's mean half gives raw outputs. Also the (O,) output scale,
+        which the (normalised) standard deviation still needs.
 
-        Tensor version counters move on every in-place write (optimizer steps, ``load_state_dict``, the elite
-        choice), so the copy is rebuilt exactly when something it depends on changed.
+        Copied once per weight change: tensor version counters move on every in-place write (optimizer steps,
+        ``load_state_dict``, the normalisers and the elite choice of a fit), so the copy is rebuilt exactly when
+        something it depends on changed.
         """
         layers = (*self.hidden, self.head)
-        key = (self.elites._version, *(p._version for layer in layers for p in (layer.weight, layer.bias)))
+        norms = (self.elites, self.in_mean, self.in_std, self.out_mean, self.out_std)
+        key = tuple(t._version for t in (*norms, *(p for layer in layers for p in (layer.weight, layer.bias))))
         if self._elite_cache is None or self._elite_cache[0] != key:
             with th.inference_mode(False), th.no_grad():
                 copies = [(layer.weight[self.elites].clone(), layer.bias[self.elites].clone()) for layer in layers]
-            self._elite_cache = (key, copies)
+                # x_norm @ W + b = x @ (W / std[:, None]) + (b - (mean / std) @ W)
+                w0, b0 = copies[0]
+                copies[0] = (w0 / self.in_std[:, None], b0 - ((self.in_mean / self.in_std) @ w0).unsqueeze(1))
+                # the mean half of the head, scaled back to raw units: y = y_norm * out_std + out_mean
+                wh, bh = copies[-1]
+                out_dim = self.out_std.shape[0]
+                wh[..., :out_dim] *= self.out_std
+                bh[..., :out_dim] = bh[..., :out_dim] * self.out_std + self.out_mean
+            self._elite_cache = (key, (copies, self.out_std.clone()))
         return self._elite_cache[1]
+
+    def _bound_logvar(self, logvar: th.Tensor) -> th.Tensor:
+        logvar = self.max_logvar - F.softplus(self.max_logvar - logvar)
+        return self.min_logvar + F.softplus(logvar - self.min_logvar)
 
     def _run(self, x: th.Tensor, layers: list[tuple[th.Tensor, th.Tensor]]) -> tuple[th.Tensor, th.Tensor]:
         h = (x - self.in_mean) / self.in_std
         for weight, bias in layers[:-1]:
             h = F.silu(th.baddbmm(bias, h, weight))
         mean, logvar = th.baddbmm(layers[-1][1], h, layers[-1][0]).chunk(2, dim=-1)
-        logvar = self.max_logvar - F.softplus(self.max_logvar - logvar)
-        logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
-        return mean, logvar
+        return mean, self._bound_logvar(logvar)
 
     def sample(self, obs: th.Tensor, actions: th.Tensor, generator: th.Generator | None = None) -> tuple[th.Tensor, th.Tensor]:
         """TS1 sampling: every row draws a random elite at every call.
@@ -115,12 +130,14 @@ class ProbabilisticEnsemble(nn.Module):
         M, K = x.shape[0], len(self.elites)
         per = -(-M // K)
         slots = th.randperm(K * per, generator=generator, device=x.device)[:M]  # (M,) row i sits in slot i; elite slot // per
-        dealt = x.new_zeros(K * per, x.shape[1]).index_copy_(0, slots, x)  # (K*per, D)
-        mean, logvar = self._run(dealt.view(K, per, -1), self._elite_layers())  # (K, per, O)
-        mean, logvar = mean.reshape(K * per, -1)[slots], logvar.reshape(K * per, -1)[slots]  # (M, O)
-        std = (0.5 * logvar).exp()
+        h = x.new_zeros(K * per, x.shape[1]).index_copy_(0, slots, x).view(K, per, -1)  # (K, per, D)
+        layers, out_std = self._elite_layers()
+        for weight, bias in layers[:-1]:
+            h = F.silu(th.baddbmm(bias, h, weight))
+        head = th.baddbmm(layers[-1][1], h, layers[-1][0]).reshape(K * per, -1)[slots]  # (M, 2 O)
+        mean, logvar = head.chunk(2, dim=-1)  # (M, O) each: mean in raw units, log-variance normalised
         noise = th.randn(mean.shape, generator=generator, device=x.device, dtype=mean.dtype)
-        out = (mean + std * noise) * self.out_std + self.out_mean  # (M, O)
+        out = mean + (0.5 * self._bound_logvar(logvar)).exp() * out_std * noise  # (M, O)
         return out[:, : self.obs_dim], out[:, self.obs_dim]
 
 
@@ -179,7 +196,9 @@ class EnsembleDynamics(OnboardModel):
         if min(batch_size, max_epochs, patience, updates_per_fit) < 1:
             raise ValueError("dynamics_kwargs: batch_size, max_epochs, patience and updates_per_fit must be >= 1")
         self.ensemble = ProbabilisticEnsemble(obs_dim, action_dim, n_members, n_elites, hidden_size, n_layers).to(device)
-        self.optimizer = th.optim.Adam(self.ensemble.parameters(), lr=learning_rate, weight_decay=weight_decay)
+        self.optimizer = th.optim.Adam(
+            self.ensemble.parameters(), lr=learning_rate, weight_decay=weight_decay, fused=fused_adam_supported(device) or None
+        )
         self.termination_fn = termination_fn
         self.batch_size, self.holdout_ratio, self.max_holdout = batch_size, holdout_ratio, max_holdout
         self.max_epochs, self.patience, self.max_train_samples = max_epochs, patience, max_train_samples
@@ -265,6 +284,8 @@ class EnsembleDynamics(OnboardModel):
             model.elites.copy_(th.argsort(mse)[: len(model.elites)])
             model.n_fits += 1
             val_nll = self._nll(x_hold.unsqueeze(0).expand(E, -1, -1), y_hold.unsqueeze(0).expand(E, -1, -1))
+        # Fused Adam writes the weights without moving their version counters: drop the sampling copy explicitly.
+        model._elite_cache = None
         self.last_losses = {
             "train_loss": train_loss,
             "val_loss": float(val_nll[model.elites].mean()),

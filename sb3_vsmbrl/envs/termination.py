@@ -26,9 +26,8 @@ def hopper_v5(obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor) -> th.Ten
     every entry of obs[1:] is inside (-100, 100). The env checks unclipped velocities; the observation
     clips them to ±10, so that part of the check can never fire on observations (it does not in practice
     either: a velocity of 100 is far outside what the hopper reaches)."""
-    z, angle = next_obs[:, 0], next_obs[:, 1]
-    healthy = (z > 0.7) & (angle > -0.2) & (angle < 0.2) & ((next_obs[:, 1:] > -100) & (next_obs[:, 1:] < 100)).all(dim=1)
-    return ~healthy
+    rest = next_obs[:, 1:].abs()  # (M, S-1): |angle| first
+    return ~((next_obs[:, 0] > 0.7) & (rest[:, 0] < 0.2) & (rest < 100).all(dim=1))  # NaN anywhere terminates
 
 
 def walker2d_v5(obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor) -> th.Tensor:

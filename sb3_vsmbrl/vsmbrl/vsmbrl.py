@@ -21,8 +21,10 @@ from torch.nn import functional as F
 from sb3_vsmbrl.buffers import ImaginedReplayBuffer
 from sb3_vsmbrl.dynamics.base import OnboardModel
 from sb3_vsmbrl.envs.termination import TerminationFn, get_termination_fn
+from sb3_vsmbrl.optim import fused_adam_supported
 from sb3_vsmbrl.planning import Plan, shoot
 from sb3_vsmbrl.scoring import SCORERS, Scorer, get_scorer
+from sb3_vsmbrl.vsmbrl.nets import FastActor, FastCritics
 from sb3_vsmbrl.vsmbrl.policies import CnnPolicy, MlpPolicy, MultiInputPolicy
 
 SelfVSMBRL = TypeVar("SelfVSMBRL", bound="VSMBRL")
@@ -228,6 +230,8 @@ class VSMBRL(SAC):
     # ------------------------------------------------------------------ setup
     def _setup_model(self) -> None:
         super()._setup_model()
+        if self.planning:
+            self._fuse_adam()
         self.scorer = get_scorer(self.scoring)
         self.dynamics_model: OnboardModel | None = self._make_dynamics() if self.planning else None
         obs_dim, action_dim = _flat_dim(self.observation_space), _flat_dim(self.action_space)
@@ -241,6 +245,21 @@ class VSMBRL(SAC):
         self._last_model_fit = -(10**18)
         self._announced_ready: bool | None = None
         self.plan_stats = {"calls": 0, "invalid_candidates": 0, "fallbacks": 0}
+        self._fast_nets: tuple[Any, ...] | None = None
+
+    def _fuse_adam(self) -> None:
+        """Rebuild the actor's and critic's Adam with its fused kernel, when the user chose no optimizer settings.
+
+        Same update rule, one kernel per step instead of a Python loop over the parameter tensors: on a CPU that
+        is about a third of the time of each critic update, and VSMBRL makes N + 1 of them per env step.
+        ``planning=False`` keeps SB3's optimizer exactly, so it stays bit-for-bit SAC.
+        """
+        policy = self.policy
+        if policy.optimizer_class is not th.optim.Adam or policy.optimizer_kwargs or not fused_adam_supported(self.device):
+            return
+        for net in (self.actor, self.critic):
+            params = [p for group in net.optimizer.param_groups for p in group["params"]]
+            net.optimizer = th.optim.Adam(params, lr=net.optimizer.param_groups[0]["lr"], fused=True)
 
     def _make_dynamics(self) -> OnboardModel:
         obs_dim, action_dim = _flat_dim(self.observation_space), _flat_dim(self.action_space)
@@ -260,16 +279,34 @@ class VSMBRL(SAC):
         return EnsembleDynamics(obs_dim, action_dim, termination, self.device, **self.dynamics_kwargs)
 
     # ------------------------------------------------------------------ acting
+    def _nets(self) -> tuple[Any, Any]:
+        """The planner's forward passes: plain-tensor ones for SB3's MLP actor and critics, the modules otherwise.
+
+        :return: ``actor_fn`` (M, S) -> mean, log_std (M, A) and ``critics_fn`` (M, S), (M, A) -> (C, M)
+        """
+        actor, critic = self.actor, self.critic
+        owners = (actor, critic, actor.optimizer, critic.optimizer)
+        if self._fast_nets is None or any(a is not b for a, b in zip(self._fast_nets[:4], owners, strict=True)):
+            try:
+                fast: tuple[Any, Any] = (FastActor(actor), FastCritics(critic))
+            except TypeError:
+                fast = (
+                    lambda obs: actor.get_action_dist_params(obs)[:2],
+                    lambda obs, actions: th.cat(critic(obs, actions), dim=1).t(),
+                )
+            self._fast_nets = (*owners, *fast)
+        return self._fast_nets[4], self._fast_nets[5]
+
     def _policy_fn(self, obs: th.Tensor, generator: th.Generator | None) -> tuple[th.Tensor, th.Tensor]:
         """(M, S) -> sampled and mean squashed-Gaussian actions (M, A), with noise from ``generator``."""
-        mean, log_std, _ = self.actor.get_action_dist_params(obs)
+        mean, log_std = self._nets()[0](obs)
         noise = th.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
         return th.tanh(mean + log_std.exp() * noise), th.tanh(mean)
 
     def _value_fn(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
         """(M, S), (M, A) -> (M,) the twin critics reduced by ``q_reduction``."""
-        q = th.cat(self.critic(obs, actions), dim=1)  # (M, n_critics)
-        return q.min(dim=1).values if self.q_reduction == "min" else q.mean(dim=1)
+        q = self._nets()[1](obs, actions)  # (n_critics, M)
+        return q.min(dim=0).values if self.q_reduction == "min" else q.mean(dim=0)
 
     def plan(self, obs: th.Tensor, deterministic: bool = False) -> Plan:
         """Run the planner on (B, S) observations already on ``self.device``; see :func:`sb3_vsmbrl.planning.shoot`."""
@@ -319,7 +356,8 @@ class VSMBRL(SAC):
                 self._announce(False)
                 self.logger.record("planner/active", 0.0)
             return self.policy.predict(observation, state, episode_start, deterministic)
-        self.policy.set_training_mode(False)
+        if self.policy.training:
+            self.policy.set_training_mode(False)
         obs_tensor, vectorized = self.policy.obs_to_tensor(observation)
         assert isinstance(obs_tensor, th.Tensor)  # Box observations only, checked at construction
         start = time.perf_counter()
@@ -458,6 +496,7 @@ class VSMBRL(SAC):
             "_train_generator",
             "_collecting",
             "_announced_ready",
+            "_fast_nets",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:

@@ -1,0 +1,146 @@
+"""Plain-tensor forward passes of SB3's MLP actor and twin critics, for the planner's horizon loop.
+
+At a handful of rows the planner is dispatch-bound: each ``nn.Module`` call and each small op costs microseconds,
+while the matmuls themselves cost less. These functions compute exactly what ``Actor.get_action_dist_params`` and
+``ContinuousCritic.forward`` compute for SB3's default ``FlattenExtractor`` MLPs, with fewer calls:
+
+- the actor's ``mu`` and ``log_std`` heads run as one matmul;
+- the critics' layers are stacked, (C, in, out), and all C critics run in one batched matmul per layer.
+
+The stacked copies are rebuilt only when a weight changed (see ``_VersionCache``), so evaluation reuses them and
+training pays one copy per update. The caller rebuilds these objects when the networks or their optimizers are
+replaced. Any other architecture (custom features extractors, images, gSDE, unknown activations) raises TypeError
+here and the caller uses the modules themselves.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch as th
+from stable_baselines3.common.policies import ContinuousCritic
+from stable_baselines3.common.torch_layers import FlattenExtractor
+from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN, Actor
+from torch import nn
+from torch.nn import functional as F
+
+ACTIVATIONS: dict[type[nn.Module], Callable[[th.Tensor], th.Tensor]] = {
+    nn.ReLU: F.relu,
+    nn.Tanh: th.tanh,
+    nn.SiLU: F.silu,
+    nn.ELU: F.elu,
+    nn.GELU: F.gelu,
+    nn.Sigmoid: th.sigmoid,
+    nn.Identity: lambda x: x,
+}
+
+Layers = list[tuple[nn.Linear, Callable[[th.Tensor], th.Tensor] | None]]
+
+
+def _mlp_layers(net: nn.Module) -> Layers | None:
+    """An ``nn.Sequential`` of Linear layers, each optionally followed by a known activation -> [(linear, act)]."""
+    if not isinstance(net, nn.Sequential):
+        return None
+    layers: Layers = []
+    for module in net:
+        if isinstance(module, nn.Linear):
+            layers.append((module, None))
+        elif type(module) in ACTIVATIONS and layers and layers[-1][1] is None:
+            layers[-1] = (layers[-1][0], ACTIVATIONS[type(module)])
+        else:
+            return None
+    return layers
+
+
+class _VersionCache:
+    """Tensors derived from parameters, recomputed when any of them was written in place.
+
+    Version counters move on ordinary in-place writes (``load_state_dict``, Polyak updates, foreach/for-loop
+    optimizers); Adam's fused kernel writes without moving them, so every optimizer step also counts, through a
+    post-step hook on the optimizer that owns the parameters.
+    """
+
+    def __init__(self, params: list[th.Tensor], optimizer: th.optim.Optimizer, build: Callable[[], list[th.Tensor]]) -> None:
+        self.params, self.build = params, build
+        self.steps = 0
+        self.hook = optimizer.register_step_post_hook(self._count_step)
+        self.key: tuple[int, ...] | None = None
+        self.value: list[th.Tensor] = []
+
+    def _count_step(self, *_: object) -> None:
+        self.steps += 1
+
+    def get(self) -> list[th.Tensor]:
+        key = (self.steps, *(p._version for p in self.params))
+        if key != self.key:
+            with th.inference_mode(False), th.no_grad():
+                self.value = self.build()
+            self.key = key
+        return self.value
+
+
+class FastActor:
+    """(M, S) -> (mean, log_std), each (M, A): ``Actor.get_action_dist_params`` for MLP actors."""
+
+    def __init__(self, actor: Actor) -> None:
+        layers = _mlp_layers(actor.latent_pi)
+        if (
+            actor.use_sde
+            or not isinstance(actor.features_extractor, FlattenExtractor)
+            or layers is None
+            or not isinstance(actor.mu, nn.Linear)
+            or not isinstance(actor.log_std, nn.Linear)
+        ):
+            raise TypeError("not an MLP actor")
+        self.layers: Layers = layers
+        mu, log_std = actor.mu, actor.log_std
+        self.heads: _VersionCache = _VersionCache(
+            [mu.weight, mu.bias, log_std.weight, log_std.bias],
+            actor.optimizer,
+            lambda: [th.cat([mu.weight, log_std.weight]), th.cat([mu.bias, log_std.bias])],
+        )
+
+    def __call__(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        h = obs if obs.dtype == th.float32 else obs.float()
+        for linear, act in self.layers:
+            h = F.linear(h, linear.weight, linear.bias)
+            h = act(h) if act is not None else h
+        weight, bias = self.heads.get()
+        mean, log_std = F.linear(h, weight, bias).chunk(2, dim=-1)
+        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+
+class FastCritics:
+    """(M, S), (M, A) -> (C, M) the C critics' Q-values: ``ContinuousCritic.forward`` for MLP critics."""
+
+    def __init__(self, critic: ContinuousCritic) -> None:
+        nets: list[Layers] = []
+        for q_net in critic.q_networks:
+            layers = _mlp_layers(q_net)
+            if layers is None or not isinstance(critic.features_extractor, FlattenExtractor):
+                raise TypeError("not an MLP critic")
+            nets.append(layers)
+        if len({tuple((lin.weight.shape, act) for lin, act in n) for n in nets}) != 1:
+            raise TypeError("critics of different shapes")
+        self.acts = [act for _, act in nets[0]]
+        linears = [[lin for lin, _ in n] for n in nets]
+        params = [p for net in linears for lin in net for p in (lin.weight, lin.bias)]
+
+        def build() -> list[th.Tensor]:
+            out = []
+            for depth in range(len(self.acts)):
+                out.append(th.stack([net[depth].weight.t() for net in linears]))  # (C, in, out)
+                out.append(th.stack([net[depth].bias for net in linears]).unsqueeze(1))  # (C, 1, out)
+            return out
+
+        self.stacked = _VersionCache(params, critic.optimizer, build)
+        self.n_critics = len(nets)
+
+    def __call__(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        x = th.cat([obs if obs.dtype == th.float32 else obs.float(), actions], dim=1)  # (M, S + A)
+        h = x.expand(self.n_critics, *x.shape)  # (C, M, S + A)
+        stacked = self.stacked.get()
+        for depth, act in enumerate(self.acts):
+            h = th.baddbmm(stacked[2 * depth + 1], h, stacked[2 * depth])
+            h = act(h) if act is not None else h
+        return h.squeeze(-1)  # (C, M)

@@ -1,0 +1,72 @@
+"""The planner's plain-tensor forward passes must equal SB3's modules, and follow every weight change."""
+
+import pytest
+import torch as th
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from torch import nn
+
+from sb3_vsmbrl import VSMBRL
+from sb3_vsmbrl.optim import fused_adam_supported
+from sb3_vsmbrl.vsmbrl.nets import FastActor, FastCritics
+
+
+def _modules(model):
+    actor, critic = model.actor, model.critic
+    return (
+        lambda obs: actor.get_action_dist_params(obs)[:2],
+        lambda obs, actions: th.cat(critic(obs, actions), dim=1).t(),
+    )
+
+
+@pytest.mark.parametrize(
+    "policy_kwargs",
+    [
+        dict(net_arch=[16, 8]),
+        dict(net_arch=dict(pi=[8], qf=[16, 16, 4]), activation_fn=nn.Tanh, n_critics=3),
+    ],
+)
+def test_fast_nets_equal_the_modules_through_training(policy_kwargs, tiny):
+    model = VSMBRL("MlpPolicy", "Pendulum-v1", **{**tiny, "policy_kwargs": policy_kwargs}, seed=0)
+    actor_fn, critics_fn = model._nets()
+    assert isinstance(actor_fn, FastActor) and isinstance(critics_fn, FastCritics)
+    obs, actions = th.randn(6, 3), th.rand(6, 1) * 2 - 1
+    for _ in range(2):
+        with th.inference_mode():
+            mean, log_std = actor_fn(obs)
+            q = critics_fn(obs, actions)
+            ref_actor, ref_critics = _modules(model)
+            ref_mean, ref_log_std = ref_actor(obs)
+            assert q.shape == (policy_kwargs.get("n_critics", 2), 6)
+            assert th.allclose(mean, ref_mean, atol=1e-6) and th.allclose(log_std, ref_log_std, atol=1e-6)
+            assert th.allclose(q, ref_critics(obs, actions), atol=1e-5)
+        # Training moves every weight in place: the stacked copies must follow.
+        model.learn(80)
+
+
+def test_other_architectures_use_the_modules(tiny):
+    class Extractor(BaseFeaturesExtractor):
+        def __init__(self, observation_space):
+            super().__init__(observation_space, features_dim=4)
+            self.net = nn.Linear(3, 4)
+
+        def forward(self, obs):
+            return th.relu(self.net(obs))
+
+    kwargs = {**tiny, "policy_kwargs": dict(net_arch=[16], features_extractor_class=Extractor)}
+    model = VSMBRL("MlpPolicy", "Pendulum-v1", **kwargs, seed=0)
+    actor_fn, critics_fn = model._nets()
+    assert not isinstance(actor_fn, FastActor) and not isinstance(critics_fn, FastCritics)
+    model.learn(130)  # past model_learning_starts: the planner runs on the modules
+    assert model.plan_stats["calls"] > 0
+
+
+@pytest.mark.skipif(not fused_adam_supported("cpu"), reason="this torch has no fused Adam on the CPU")
+def test_planning_uses_fused_adam_unless_the_user_chose_optimizer_settings(tiny):
+    fused = VSMBRL("MlpPolicy", "Pendulum-v1", **tiny)
+    assert fused.critic.optimizer.defaults["fused"] and fused.actor.optimizer.defaults["fused"]
+    assert fused.dynamics_model.optimizer.defaults["fused"]
+    chosen = {**tiny, "policy_kwargs": dict(net_arch=[32], optimizer_kwargs=dict(eps=1e-5))}
+    mine = VSMBRL("MlpPolicy", "Pendulum-v1", **chosen)
+    assert not mine.critic.optimizer.defaults["fused"] and mine.critic.optimizer.defaults["eps"] == 1e-5
+    sac_like = VSMBRL("MlpPolicy", "Pendulum-v1", **tiny, planning=False)
+    assert not sac_like.critic.optimizer.defaults["fused"]
