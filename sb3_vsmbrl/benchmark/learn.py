@@ -21,7 +21,6 @@ import argparse
 import copy
 import csv
 import hashlib
-import inspect
 import json
 import os
 import platform
@@ -229,11 +228,12 @@ def load_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
     return copy.deepcopy(entries[env_id])
 
 
-def _check_kwargs(cls: type, kwargs: dict[str, Any], env_id: str) -> None:
+def _check_yaml_keys(cls: type, kwargs: dict[str, Any], env_id: str) -> None:
+    from sb3_vsmbrl.vsmbrl.vsmbrl import unknown_arguments
+
     # A YAML key the harness would silently drop (normalize, n_envs, env_wrapper ...) would make the run differ
     # from what the file says; refuse it instead.
-    accepted = set(inspect.signature(cls).parameters) - {"policy", "env"}
-    unknown = sorted(set(kwargs) - accepted)
+    unknown, _ = unknown_arguments(cls, kwargs, fixed=("policy", "env"))
     if unknown:
         raise ValueError(f"{env_id}: {cls.__name__} does not take {unknown}; the benchmark runs constructor arguments only")
 
@@ -264,7 +264,7 @@ def make_spec(preset: Preset, budget: EnvBudget, method: str, seed: int, n_times
             params.pop("dynamics_kwargs", None)
         elif preset.ensemble_overrides:
             params["dynamics_kwargs"] = {**params.get("dynamics_kwargs", {}), **preset.ensemble_overrides}
-    _check_kwargs(VSMBRL if algo == "vsmbrl" else SAC, params, budget.env_id)
+    _check_yaml_keys(VSMBRL if algo == "vsmbrl" else SAC, params, budget.env_id)
     total = n_timesteps or budget.n_timesteps or yaml_budget
     if total is None:
         raise ValueError(f"{budget.env_id}: no budget (neither the preset nor the YAML gives n_timesteps)")

@@ -41,10 +41,15 @@ def _env_id_of(env: Any) -> str | None:
     return getattr(spec, "id", None)
 
 
+def unknown_arguments(cls: type, kwargs: dict[str, Any], fixed: tuple[str, ...]) -> tuple[list[str], list[str]]:
+    """The keys of ``kwargs`` that ``cls``'s constructor does not take, and the ones it takes (less ``fixed``)."""
+    allowed = [name for name in inspect.signature(cls).parameters if name not in fixed]
+    return sorted(set(kwargs) - set(allowed)), allowed
+
+
 def _check_kwargs(cls: type, kwargs: dict[str, Any], fixed: tuple[str, ...]) -> None:
     """Unknown ``dynamics_kwargs`` keys are an error naming the keys the chosen model takes."""
-    allowed = [name for name in inspect.signature(cls).parameters if name not in fixed]
-    unknown = sorted(set(kwargs) - set(allowed))
+    unknown, allowed = unknown_arguments(cls, kwargs, fixed)
     if unknown:
         raise ValueError(f"dynamics_kwargs: {unknown} are not settings of {cls.__name__}; it takes {allowed}")
 
