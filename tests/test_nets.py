@@ -70,3 +70,22 @@ def test_planning_uses_fused_adam_unless_the_user_chose_optimizer_settings(tiny)
     assert not mine.critic.optimizer.defaults["fused"] and mine.critic.optimizer.defaults["eps"] == 1e-5
     sac_like = VSMBRL("MlpPolicy", "Pendulum-v1", **tiny, planning=False)
     assert not sac_like.critic.optimizer.defaults["fused"]
+
+
+def test_replaced_optimizers_get_fresh_passes(tiny):
+    model = VSMBRL("MlpPolicy", "Pendulum-v1", **tiny, seed=0)
+    first = model._nets()
+    assert model._nets()[0] is first[0]  # reused while nothing changed
+    old_hooks = len(model.critic.optimizer._optimizer_step_post_hooks)
+    fused = fused_adam_supported("cpu") or None  # fused writes leave version counters alone: the hook must count
+    model.critic.optimizer = th.optim.Adam(model.critic.parameters(), lr=1e-3, fused=fused)
+    actor_fn, critics_fn = model._nets()
+    assert actor_fn is not first[0] and critics_fn is not first[1]
+    assert len(model.actor.optimizer._optimizer_step_post_hooks) == 1  # the old pass's hook was removed
+    assert old_hooks == 1
+    obs, actions = th.randn(5, 3), th.rand(5, 1)
+    model.critic.optimizer.zero_grad()
+    model.critic(obs, actions)[0].sum().backward()
+    model.critic.optimizer.step()  # a step of the new optimizer must reach the new stacked copies
+    with th.inference_mode():
+        assert th.allclose(critics_fn(obs, actions), _modules(model)[1](obs, actions), atol=1e-5)

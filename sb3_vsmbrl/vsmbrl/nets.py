@@ -67,6 +67,10 @@ class _VersionCache:
         self.key: tuple[int, ...] | None = None
         self.value: list[th.Tensor] = []
 
+    def close(self) -> None:
+        """Stop counting the optimizer's steps (the owner replaced the networks or the optimizer)."""
+        self.hook.remove()
+
     def _count_step(self, *_: object) -> None:
         self.steps += 1
 
@@ -99,6 +103,9 @@ class FastActor:
             actor.optimizer,
             lambda: [th.cat([mu.weight, log_std.weight]), th.cat([mu.bias, log_std.bias])],
         )
+
+    def close(self) -> None:
+        self.heads.close()
 
     def __call__(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         h = obs if obs.dtype == th.float32 else obs.float()
@@ -135,6 +142,9 @@ class FastCritics:
 
         self.stacked = _VersionCache(params, critic.optimizer, build)
         self.n_critics = len(nets)
+
+    def close(self) -> None:
+        self.stacked.close()
 
     def __call__(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
         x = th.cat([obs if obs.dtype == th.float32 else obs.float(), actions], dim=1)  # (M, S + A)

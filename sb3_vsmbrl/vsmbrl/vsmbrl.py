@@ -292,14 +292,20 @@ class VSMBRL(SAC):
         actor, critic = self.actor, self.critic
         owners = (actor, critic, actor.optimizer, critic.optimizer)
         if self._fast_nets is None or any(a is not b for a, b in zip(self._fast_nets[:4], owners, strict=True)):
+            for old in self._fast_nets[4:] if self._fast_nets is not None else ():
+                if isinstance(old, (FastActor, FastCritics)):
+                    old.close()
+            actor_fn: Any
+            critics_fn: Any
             try:
-                fast: tuple[Any, Any] = (FastActor(actor), FastCritics(critic))
+                actor_fn = FastActor(actor)
             except TypeError:
-                fast = (
-                    lambda obs: actor.get_action_dist_params(obs)[:2],
-                    lambda obs, actions: th.cat(critic(obs, actions), dim=1).t(),
-                )
-            self._fast_nets = (*owners, *fast)
+                actor_fn = lambda obs: actor.get_action_dist_params(obs)[:2]  # noqa: E731
+            try:
+                critics_fn = FastCritics(critic)
+            except TypeError:
+                critics_fn = lambda obs, actions: th.cat(critic(obs, actions), dim=1).t()  # noqa: E731
+            self._fast_nets = (*owners, actor_fn, critics_fn)
         return self._fast_nets[4], self._fast_nets[5]
 
     def _policy_fn(self, obs: th.Tensor, generator: th.Generator | None) -> tuple[th.Tensor, th.Tensor]:
