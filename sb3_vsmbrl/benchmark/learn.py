@@ -131,8 +131,8 @@ PRESETS: dict[str, Preset] = {
         description="harness check: one sparse env, 160 steps, tiny networks, N=2, H=2 (seconds per run)",
     ),
     # The paper's settings at budgets a 2-core CPU machine gets through in a few hours: with both cores busy a
-    # VSMBRL run makes about 15-20 env steps/s and SAC about 55 (docs/benchmarks.md), so 7 methods x 2 seeds x
-    # 45k steps is about 5 hours on 2 workers.
+    # VSMBRL run makes about 15-20 env steps/s and SAC about 55 (docs/benchmarks.md). The three pendulum envs took
+    # 96.5 min per on-board model on 2 workers; the whole preset is about 7 hours.
     "cpu": Preset(
         name="cpu",
         envs=(
