@@ -121,10 +121,12 @@ class FastCritics:
     """(M, S), (M, A) -> (C, M) the C critics' Q-values: ``ContinuousCritic.forward`` for MLP critics."""
 
     def __init__(self, critic: ContinuousCritic) -> None:
+        if not isinstance(critic.features_extractor, FlattenExtractor):
+            raise TypeError("not an MLP critic")
         nets: list[Layers] = []
         for q_net in critic.q_networks:
             layers = _mlp_layers(q_net)
-            if layers is None or not isinstance(critic.features_extractor, FlattenExtractor):
+            if layers is None:
                 raise TypeError("not an MLP critic")
             nets.append(layers)
         if len({tuple((lin.weight.shape, act) for lin, act in n) for n in nets}) != 1:

@@ -22,7 +22,7 @@ from sb3_vsmbrl.buffers import ImaginedReplayBuffer
 from sb3_vsmbrl.dynamics.base import OnboardModel
 from sb3_vsmbrl.envs.termination import TerminationFn, get_termination_fn
 from sb3_vsmbrl.optim import fused_adam_supported
-from sb3_vsmbrl.planning import Plan, shoot
+from sb3_vsmbrl.planning import Plan, PolicyFn, ValueFn, shoot
 from sb3_vsmbrl.scoring import SCORERS, Scorer, get_scorer
 from sb3_vsmbrl.vsmbrl.nets import FastActor, FastCritics
 from sb3_vsmbrl.vsmbrl.policies import CnnPolicy, MlpPolicy, MultiInputPolicy
@@ -255,8 +255,8 @@ class VSMBRL(SAC):
     def _fuse_adam(self) -> None:
         """Rebuild the actor's and critic's Adam with its fused kernel, when the user chose no optimizer settings.
 
-        Same update rule, one kernel per step instead of a Python loop over the parameter tensors: on a CPU that
-        is about a third of the time of each critic update, and VSMBRL makes N + 1 of them per env step.
+        Same update rule, one kernel per step instead of a Python loop over the parameter tensors; VSMBRL makes
+        N + 1 critic updates per env step, so the optimizer step counts (measured in docs/benchmarks.md).
         ``planning=False`` keeps SB3's optimizer exactly, so it stays bit-for-bit SAC.
         """
         policy = self.policy
@@ -308,16 +308,25 @@ class VSMBRL(SAC):
             self._fast_nets = (*owners, actor_fn, critics_fn)
         return self._fast_nets[4], self._fast_nets[5]
 
-    def _policy_fn(self, obs: th.Tensor, generator: th.Generator | None) -> tuple[th.Tensor, th.Tensor]:
-        """(M, S) -> sampled and mean squashed-Gaussian actions (M, A), with noise from ``generator``."""
-        mean, log_std = self._nets()[0](obs)
-        noise = th.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
-        return th.tanh(mean + log_std.exp() * noise), th.tanh(mean)
+    def _planner_fns(self) -> tuple[PolicyFn, ValueFn]:
+        """The planner's policy and value functions, resolved once per :meth:`plan` call (not per horizon step).
 
-    def _value_fn(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
-        """(M, S), (M, A) -> (M,) the twin critics reduced by ``q_reduction``."""
-        q = self._nets()[1](obs, actions)  # (n_critics, M)
-        return q.min(dim=0).values if self.q_reduction == "min" else q.mean(dim=0)
+        ``policy_fn``: (M, S) -> sampled and mean squashed-Gaussian actions (M, A), with noise from the generator;
+        ``value_fn``: (M, S), (M, A) -> (M,) the twin critics reduced by ``q_reduction``.
+        """
+        actor_fn, critics_fn = self._nets()
+        use_min = self.q_reduction == "min"
+
+        def policy_fn(obs: th.Tensor, generator: th.Generator | None) -> tuple[th.Tensor, th.Tensor]:
+            mean, log_std = actor_fn(obs)
+            noise = th.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+            return th.tanh(mean + log_std.exp() * noise), th.tanh(mean)
+
+        def value_fn(obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+            q = critics_fn(obs, actions)  # (n_critics, M)
+            return q.min(dim=0).values if use_min else q.mean(dim=0)
+
+        return policy_fn, value_fn
 
     def plan(self, obs: th.Tensor, deterministic: bool = False) -> Plan:
         """Run the planner on (B, S) observations already on ``self.device``; see :func:`sb3_vsmbrl.planning.shoot`."""
@@ -327,11 +336,12 @@ class VSMBRL(SAC):
             generator.manual_seed(self._plan_seed)
         else:
             generator = self._train_generator
+        policy_fn, value_fn = self._planner_fns()
         return shoot(
             obs,
             self.dynamics_model,
-            self._policy_fn,
-            self._value_fn,
+            policy_fn,
+            value_fn,
             self.scorer,
             self.n_trajectories,
             self.horizon,
