@@ -364,3 +364,32 @@ def test_vsmbrl_learns_and_reloads_with_the_simulator(tmp_path):
     calls = loaded.plan_stats["calls"]
     evaluate_policy(loaded, Monitor(gym.make("InvertedDoublePendulum-v5")), n_eval_episodes=1)
     assert loaded.plan_stats["calls"] > calls
+
+
+def test_vsmbrl_reads_the_sparse_mode_from_the_env():
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from sb3_vsmbrl import VSMBRL
+    from sb3_vsmbrl.envs import SparseReward
+
+    def build(env, **kwargs):
+        return VSMBRL("MlpPolicy", env, dynamics="simulator", policy_kwargs=dict(net_arch=[8]), **kwargs)
+
+    sparse_id = "SparseInvertedDoublePendulum-v5"
+    assert build(sparse_id).dynamics_model.sparse_mode == "last"
+    dense_env = make_vec_env(sparse_id, env_kwargs=dict(mode="dense"))
+    assert build(dense_env).dynamics_model.sparse_mode == "dense"
+    with pytest.raises(ValueError, match=r"dynamics_kwargs: sparse_mode='last', but the env pays .*mode='dense'"):
+        build(dense_env, dynamics_kwargs=dict(sparse_mode="last"))
+    with pytest.raises(ValueError, match=r"env: SparseReward\(mode='cumulative'\)"):
+        build(make_vec_env(sparse_id, env_kwargs=dict(mode="cumulative")))
+    # A dense id wrapped by hand would be planned on dense rewards: refused, naming the sparse id to pass.
+    hand_wrapped = make_vec_env("InvertedDoublePendulum-v5", wrapper_class=SparseReward)
+    with pytest.raises(ValueError, match="env_id='InvertedDoublePendulum-v5' is a dense id"):
+        build(hand_wrapped)
+    assert build(hand_wrapped, env_id=sparse_id).dynamics_model.sparse_mode == "last"
+    # The planner's rewards follow the detected mode: with mode="dense" a surviving step pays the dense reward.
+    model = build(dense_env)
+    obs = th.as_tensor(dense_env.reset())
+    step = model.dynamics_model.step(model.dynamics_model.reset(obs), th.zeros(1, 1))
+    assert not bool(step.terminated[0]) and float(step.reward[0]) > 0

@@ -20,6 +20,7 @@ from torch.nn import functional as F
 
 from sb3_vsmbrl.buffers import ImaginedReplayBuffer
 from sb3_vsmbrl.dynamics.base import OnboardModel
+from sb3_vsmbrl.envs.sparse import SparseReward
 from sb3_vsmbrl.envs.termination import TerminationFn, get_termination_fn
 from sb3_vsmbrl.optim import fused_adam_supported
 from sb3_vsmbrl.planning import Plan, PolicyFn, ValueFn, shoot
@@ -39,6 +40,21 @@ def _env_id_of(env: Any) -> str | None:
     except Exception:  # a VecEnv whose envs cannot report a spec
         return None
     return getattr(spec, "id", None)
+
+
+def _sparse_mode_of(env: Any) -> str | None:
+    """The ``SparseReward`` mode a VecEnv's envs pay their reward with; None when they are not wrapped in it."""
+    if not isinstance(env, VecEnv):
+        return None
+    wrapped = env.env_is_wrapped(SparseReward)
+    if not any(wrapped):
+        return None
+    modes = set(env.get_attr("mode")) if all(wrapped) else set()
+    if len(modes) != 1:
+        raise ValueError(
+            "env: dynamics='simulator' needs every env wrapped in SparseReward with one mode, or none of them wrapped"
+        )
+    return str(modes.pop())
 
 
 def unknown_arguments(cls: type, kwargs: dict[str, Any], fixed: tuple[str, ...]) -> tuple[list[str], list[str]]:
@@ -276,12 +292,40 @@ class VSMBRL(SAC):
             if self.env_id is None:
                 raise ValueError("dynamics='simulator' needs env_id: pass env as a registered id string or env_id=")
             _check_kwargs(SimulatorModel, self.dynamics_kwargs, fixed=("env_id", "action_space", "device"))
-            return SimulatorModel(self.env_id, self.action_space, self.device, **self.dynamics_kwargs)  # type: ignore[arg-type]
+            return self._make_simulator(SimulatorModel)
         from sb3_vsmbrl.dynamics.ensemble import EnsembleDynamics
 
         _check_kwargs(EnsembleDynamics, self.dynamics_kwargs, fixed=("obs_dim", "action_dim", "termination_fn", "device"))
         termination = self.termination_fn if self.termination_fn is not None else get_termination_fn(self.env_id)
         return EnsembleDynamics(obs_dim, action_dim, termination, self.device, **self.dynamics_kwargs)
+
+    def _make_simulator(self, simulator_class: Any) -> OnboardModel:
+        """The exact simulator, paying rewards the way the training env does.
+
+        A sparse id's model follows ``SparseReward(mode="last")`` unless told otherwise; when the env is wrapped in
+        ``SparseReward``, its mode is read from the env, so an env built with ``mode="dense"`` is planned on the
+        dense reward without ``dynamics_kwargs``. A ``sparse_mode`` that contradicts the env is an error.
+        """
+        kwargs = dict(self.dynamics_kwargs)
+        env_mode = _sparse_mode_of(self.env)
+        if env_mode == "cumulative":
+            raise ValueError(
+                "env: SparseReward(mode='cumulative') pays the episode's summed reward, which needs the episode's past "
+                "return; dynamics='simulator' cannot know it (use mode='last', the paper's, or 'dense')"
+            )
+        if env_mode is not None:
+            given = kwargs.setdefault("sparse_mode", env_mode)
+            if given != env_mode:
+                raise ValueError(
+                    f"dynamics_kwargs: sparse_mode={given!r}, but the env pays its reward with SparseReward(mode={env_mode!r})"
+                )
+        model = simulator_class(self.env_id, self.action_space, self.device, **kwargs)
+        if env_mode not in (None, "dense") and not model.decoder.sparse:
+            raise ValueError(
+                f"env: wrapped in SparseReward(mode={env_mode!r}), but env_id={self.env_id!r} is a dense id, so the "
+                "simulator would plan on dense rewards: pass the sparse id as env_id (e.g. 'SparseHopper-v5')"
+            )
+        return model
 
     # ------------------------------------------------------------------ acting
     def _nets(self) -> tuple[Any, Any]:
