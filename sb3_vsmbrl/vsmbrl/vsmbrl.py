@@ -283,29 +283,29 @@ class VSMBRL(SAC):
             net.optimizer = th.optim.Adam(params, lr=net.optimizer.param_groups[0]["lr"], fused=True)
 
     def _make_dynamics(self) -> OnboardModel:
-        obs_dim, action_dim = _flat_dim(self.observation_space), _flat_dim(self.action_space)
         if self.dynamics == "simulator":
-            from sb3_vsmbrl.dynamics.simulator import SimulatorModel
-
-            if self._vec_normalize_env is not None:
-                raise ValueError("dynamics='simulator' rebuilds MuJoCo states from raw observations: do not use VecNormalize")
-            if self.env_id is None:
-                raise ValueError("dynamics='simulator' needs env_id: pass env as a registered id string or env_id=")
-            _check_kwargs(SimulatorModel, self.dynamics_kwargs, fixed=("env_id", "action_space", "device"))
-            return self._make_simulator(SimulatorModel)
+            return self._make_simulator()
         from sb3_vsmbrl.dynamics.ensemble import EnsembleDynamics
 
+        obs_dim, action_dim = _flat_dim(self.observation_space), _flat_dim(self.action_space)
         _check_kwargs(EnsembleDynamics, self.dynamics_kwargs, fixed=("obs_dim", "action_dim", "termination_fn", "device"))
         termination = self.termination_fn if self.termination_fn is not None else get_termination_fn(self.env_id)
         return EnsembleDynamics(obs_dim, action_dim, termination, self.device, **self.dynamics_kwargs)
 
-    def _make_simulator(self, simulator_class: Any) -> OnboardModel:
+    def _make_simulator(self) -> OnboardModel:
         """The exact simulator, paying rewards the way the training env does.
 
         A sparse id's model follows ``SparseReward(mode="last")`` unless told otherwise; when the env is wrapped in
         ``SparseReward``, its mode is read from the env, so an env built with ``mode="dense"`` is planned on the
         dense reward without ``dynamics_kwargs``. A ``sparse_mode`` that contradicts the env is an error.
         """
+        from sb3_vsmbrl.dynamics.simulator import SimulatorModel
+
+        if self._vec_normalize_env is not None:
+            raise ValueError("dynamics='simulator' rebuilds MuJoCo states from raw observations: do not use VecNormalize")
+        if self.env_id is None:
+            raise ValueError("dynamics='simulator' needs env_id: pass env as a registered id string or env_id=")
+        _check_kwargs(SimulatorModel, self.dynamics_kwargs, fixed=("env_id", "action_space", "device"))
         kwargs = dict(self.dynamics_kwargs)
         env_mode = _sparse_mode_of(self.env)
         if env_mode == "cumulative":
@@ -319,7 +319,7 @@ class VSMBRL(SAC):
                 raise ValueError(
                     f"dynamics_kwargs: sparse_mode={given!r}, but the env pays its reward with SparseReward(mode={env_mode!r})"
                 )
-        model = simulator_class(self.env_id, self.action_space, self.device, **kwargs)
+        model = SimulatorModel(self.env_id, self.action_space, self.device, **kwargs)  # type: ignore[arg-type]
         if env_mode not in (None, "dense") and not model.decoder.sparse:
             raise ValueError(
                 f"env: wrapped in SparseReward(mode={env_mode!r}), but env_id={self.env_id!r} is a dense id, so the "
