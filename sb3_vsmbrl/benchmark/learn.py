@@ -147,7 +147,7 @@ PRESETS: dict[str, Preset] = {
         ),
         seeds=(0, 1),
         n_eval_episodes=5,
-        description="paper settings, 4 envs at 5k-20k steps, 2 seeds (a few hours on 2 cores)",
+        description="paper settings, 5 envs (Cassie included) at 5k-20k steps, 2 seeds (about 6 h on 2 cores)",
     ),
     # The paper's envs at the YAML budgets (1M steps; 100k for InvertedPendulum), for a GPU machine or a cluster.
     "paper": Preset(
