@@ -132,8 +132,8 @@ PRESETS: dict[str, Preset] = {
     ),
     # The paper's settings at budgets a 2-core CPU machine gets through in a few hours: with both cores busy a
     # VSMBRL run makes about 15-20 env steps/s and SAC about 55 (docs/benchmarks.md). Measured at d4a2adb on 2
-    # workers: the three pendulum envs 96.5 min (simulator) and about 80 (ensemble), Hopper 74 min per seed, Cassie
-    # 27 min per seed; the whole preset about 6 hours.
+    # workers: the three pendulum envs 96.5 min (simulator) and about 80 (ensemble), Hopper 62-74 min per seed,
+    # Cassie 25-27 min per seed; the whole preset about 6 hours.
     "cpu": Preset(
         name="cpu",
         envs=(
