@@ -4,6 +4,8 @@ against closed-form values. No test here times anything."""
 import csv
 import json
 import math
+import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -168,3 +170,15 @@ def test_aggregates_are_the_closed_form_values(tmp_path):
     assert math.isnan(vs.policy_mean) and "| n/a |" in policy_table
     png = report.plot_curves(curves, SMOKE.envs[0].env_id, tmp_path / "c.png")
     assert png.stat().st_size > 10_000
+
+
+def test_the_committed_cpu_sweep_rebuilds_its_table(tmp_path):
+    # docs/benchmarks.md quotes the d4a2adb sweep from the logs committed beside it: every run of the cpu preset must
+    # be there with settings that still match the preset, and aggregating them must give the committed table.
+    committed = Path(__file__).resolve().parents[1] / "docs" / "benchmarks" / "cpu-d4a2adb"
+    shutil.copytree(committed / "runs", tmp_path / "runs")
+    specs = plan_runs(PRESETS["cpu"])
+    report.aggregate(tmp_path, specs)
+    assert [s for s in specs if not learn.is_done(tmp_path / s.relpath, s)] == []
+    assert (tmp_path / "table.md").read_text() == (committed / "table.md").read_text()
+    assert (tmp_path / "summary.csv").read_text() == (committed / "summary.csv").read_text()
