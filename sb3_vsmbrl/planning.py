@@ -20,8 +20,9 @@ import torch as th
 from sb3_vsmbrl.dynamics.base import OnboardModel
 from sb3_vsmbrl.scoring import Scorer
 
-# (M, S) observations, generator -> ((M, A) sampled actions, (M, A) mean actions), both in [-1, 1]
-PolicyFn = Callable[[th.Tensor, "th.Generator | None"], tuple[th.Tensor, th.Tensor]]
+# (M, S) observations, (M, A) standard normal noise -> ((M, A) sampled actions, (M, A) mean actions), both in
+# [-1, 1]. The planner draws the noise, so that it decides which candidates share it.
+PolicyFn = Callable[[th.Tensor, th.Tensor], tuple[th.Tensor, th.Tensor]]
 # (M, S), (M, A) -> (M,) state-action values
 ValueFn = Callable[[th.Tensor, th.Tensor], th.Tensor]
 
@@ -49,6 +50,20 @@ class Plan(NamedTuple):
     rollout: Rollout
 
 
+def _draw(generator: th.Generator | None, like: th.Tensor, *shape: int) -> th.Tensor:
+    return th.randn(shape, generator=generator, device=like.device, dtype=th.float32)
+
+
+def _rows(noise: th.Tensor, B: int, N: int) -> th.Tensor:
+    """(B', N', D) draws with B' in {1, B} and N' in {1, N} -> (G, D), one draw per contiguous group of M / G rows.
+
+    Rows are env-major (row b*N + n), so a draw shared by the N candidates of an env covers a contiguous group.
+    """
+    if noise.shape[1] == 1:
+        return noise.expand(B, 1, -1).reshape(B, -1) if noise.shape[0] != 1 else noise.reshape(1, -1)
+    return noise.expand(B, N, -1).reshape(B * N, -1)
+
+
 def shoot(
     obs: th.Tensor,
     model: OnboardModel,
@@ -60,6 +75,10 @@ def shoot(
     gamma: float,
     generator: th.Generator | None = None,
     include_mean: bool = False,
+    *,
+    action_dim: int,
+    common_noise: bool = True,
+    batch_invariant: bool = False,
 ) -> Plan:
     """Shoot ``n_candidates`` trajectories of ``horizon`` steps from each row of ``obs`` and pick the best.
 
@@ -68,11 +87,26 @@ def shoot(
     imagined buffer only). A candidate with any non-finite number on its live part scores -inf; an env whose
     candidates are all invalid gets the policy's own first action.
 
+    Noise. Candidates differ in the first action a_0, drawn independently per candidate. With ``common_noise``
+    (common random numbers), the policy noise of a_1..a_H and the model's draws (its ``noise_dim`` normals per
+    step: which member, which aleatoric sample) are shared by the N candidates of an env, so their scores differ
+    through a_0 and what follows from it, not through luck later on: the argmax picks a first action rather than
+    a lucky draw. Without it every candidate draws its own noise at every step.
+
     :param obs: (B, S) real observations, on the device of the networks, in the env's dtype: the model's ``reset``
         sees them as they are (the simulator decodes float64 states exactly), the networks get float32.
     :param include_mean: candidate 0 follows the policy's mean action at every step (deterministic predict).
+    :param action_dim: A
+    :param common_noise: share the noise of steps 1..H and the model's draws among an env's candidates
+    :param batch_invariant: draw the noise for one env and share it among all B envs, so a row's plan does not
+        depend on the other rows of the batch (deterministic predict)
     """
-    B, N = obs.shape[0], n_candidates
+    B, N, H, A = obs.shape[0], n_candidates, horizon, action_dim
+    Bn, Nc = 1 if batch_invariant else B, 1 if common_noise else N
+    R = model.noise_dim
+    eps0 = _rows(_draw(generator, obs, Bn, N, A), B, N)  # (M, A) a_0 noise, per candidate
+    eps = _draw(generator, obs, H, Bn, Nc, A)  # (H, B', N', A) noise of a_1..a_H
+    model_noise = _draw(generator, obs, H + 1, Bn, Nc, R) if R > 0 else None  # (H+1, B', N', R)
     s0 = obs.repeat_interleave(N, dim=0)  # (M, S), rows b*N .. b*N + N-1 belong to env b
     state = model.reset(s0)  # (M, Z)
     s = s0.to(th.float32)  # (M, S)
@@ -81,14 +115,17 @@ def shoot(
     mean_row = mean_row.reshape(B * N, 1)  # (M, 1)
     steps: list[tuple[th.Tensor, ...]] = []
     policy_first = policy_mean = None
-    for _ in range(horizon + 1):
-        sampled, mean = policy_fn(s, generator)  # (M, A) each
+    for t in range(H + 1):
+        noise = eps0 if t == 0 else _rows(eps[t - 1], B, N)  # (G, A), G in {1, B, M}
+        if noise.shape[0] != B * N:
+            noise = noise.repeat_interleave(B * N // noise.shape[0], dim=0)  # (M, A)
+        sampled, mean = policy_fn(s, noise)  # (M, A) each
         a = th.where(mean_row, mean, sampled) if include_mean else sampled  # (M, A)
         if policy_first is None:
             policy_first = a.reshape(B, N, -1)[:, 0]  # (B, A) the policy's own action at s_0
             policy_mean = mean.reshape(B, N, -1)[:, 0]  # (B, A)
         q = value_fn(s, a)  # (M,)
-        out = model.step(state, a, generator)
+        out = model.step(state, a, None if model_noise is None else _rows(model_noise[t], B, N))
         steps.append((s, a, out.obs, out.reward, q, out.terminated))
         s, state = out.obs, out.state
 

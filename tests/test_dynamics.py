@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 import torch as th
 
 from sb3_vsmbrl.dynamics.ensemble import EnsembleDynamics, EnsembleLinear, ProbabilisticEnsemble
@@ -58,8 +59,10 @@ def test_ensemble_fits_a_known_system():
     assert delta_err < 0.015, delta_err
     assert reward_err < 0.2, reward_err
 
-    # TS1 sampling stays near the mean and is reproducible from a generator.
-    step = lambda seed: model.step(th.tensor(s[:8]), th.tensor(a[:8]), th.Generator().manual_seed(seed))  # noqa: E731
+    # TS1 sampling stays near the mean and is a function of the given draws.
+    step = lambda seed: model.step(  # noqa: E731
+        th.tensor(s[:8]), th.tensor(a[:8]), th.randn(8, model.noise_dim, generator=th.Generator().manual_seed(seed))
+    )
     first, again = step(3), step(3)
     assert th.equal(first.obs, again.obs) and th.equal(first.reward, again.reward)
     assert (first.obs - th.tensor(nxt[:8])).abs().max() < 0.1
@@ -77,22 +80,24 @@ def test_fit_skips_non_finite_transitions():
     assert all(th.isfinite(p).all() for p in model.ensemble.parameters())
 
 
-def _replayed_sample(ens, obs, act, seed):
+def _replayed_sample(ens, obs, act, noise):
     """What sample() must return, from each row's chosen elite run through the full (unfolded) forward pass."""
-    M, K = obs.shape[0], len(ens.elites)
-    per = -(-M // K)
+    M, K, G = obs.shape[0], len(ens.elites), noise.shape[0]
     with th.no_grad():
         mean, logvar = ens(th.cat([obs, act], 1).unsqueeze(0).expand(ens.n_members, -1, -1))
-    # Replay the generator's draws: the slot permutation, then the Gaussian noise.
-    gen = th.Generator().manual_seed(seed)
-    member = ens.elites[th.randperm(K * per, generator=gen)[:M] // per]
-    noise = th.randn(M, ens.obs_dim + 1, generator=gen)
+    # Group g (rows g*M/G .. (g+1)*M/G - 1) uses draw g: its elite from the normal CDF of column 0, then the rest.
+    rows_noise = noise.repeat_interleave(M // G, dim=0)  # (M, 1 + O)
+    slot = (0.5 * (1 + th.erf(rows_noise[:, 0] / 2**0.5)) * K).long().clamp(0, K - 1)
+    member = ens.elites[slot]
     rows = th.arange(M)
-    return (mean[member, rows] + (0.5 * logvar[member, rows]).exp() * noise) * ens.out_std + ens.out_mean
+    return (mean[member, rows] + (0.5 * logvar[member, rows]).exp() * rows_noise[:, 1:]) * ens.out_std + ens.out_mean
 
 
-def test_stratified_ts1_uses_the_elites_exactly():
-    """sample() must equal running the chosen elite's own network on each row, and follow weight changes."""
+@pytest.mark.parametrize("groups", [1, 2, 7])
+def test_ts1_uses_the_elites_exactly(groups):
+    """sample() must equal running the chosen elite's own network on each row, for one draw shared by all rows,
+    a few groups (one elite per group, gathered weights) and one draw per row (every elite, then a gather), and
+    follow weight changes."""
     th.manual_seed(0)
     ens = ProbabilisticEnsemble(3, 2, n_members=4, n_elites=2, hidden_size=8, n_layers=2)
     ens.elites.copy_(th.tensor([3, 1]))
@@ -101,10 +106,11 @@ def test_stratified_ts1_uses_the_elites_exactly():
     ens.in_std.copy_(th.rand(5) + 0.5)
     ens.out_mean.copy_(th.randn(4))
     ens.out_std.copy_(th.rand(4) + 0.5)
-    obs, act = th.randn(7, 3), th.randn(7, 2)
+    obs, act = th.randn(14, 3), th.randn(14, 2)
+    noise = th.randn(groups, 1 + 4, generator=th.Generator().manual_seed(5))
     for _ in range(2):
-        delta, reward = ens.sample(obs, act, th.Generator().manual_seed(5))
-        expected = _replayed_sample(ens, obs, act, 5)
+        delta, reward = ens.sample(obs, act, noise)
+        expected = _replayed_sample(ens, obs, act, noise)
         assert th.allclose(delta, expected[:, :3], atol=1e-5) and th.allclose(reward, expected[:, 3], atol=1e-5)
         with th.no_grad():  # in-place changes of weights and normalisers must reach the cached elite weights
             ens.hidden[0].weight.add_(0.5)
@@ -117,11 +123,12 @@ def test_sampling_follows_every_refit():
     rng = np.random.default_rng(3)
     model = EnsembleDynamics(3, 2, never_terminates, n_members=3, n_elites=2, hidden_size=16, n_layers=2, max_epochs=3)
     obs, act = th.randn(9, 3), th.randn(9, 2)
+    noise = th.randn(9, model.noise_dim, generator=th.Generator().manual_seed(1))
     for _ in range(3):
         model.fit_arrays(*linear_system(400, rng))
         with th.inference_mode():
-            delta, reward = model.ensemble.sample(obs, act, th.Generator().manual_seed(1))
-        expected = _replayed_sample(model.ensemble, obs, act, 1)
+            delta, reward = model.ensemble.sample(obs, act, noise)
+        expected = _replayed_sample(model.ensemble, obs, act, noise)
         assert th.allclose(delta, expected[:, :3], atol=1e-5) and th.allclose(reward, expected[:, 3], atol=1e-5)
 
 
@@ -135,5 +142,5 @@ def test_constant_columns_are_not_blown_up_by_normalisation():
     assert model.ensemble.in_std[2] == 1.0 and model.ensemble.out_std[2] == 1.0
     probe = th.tensor(s[:4])
     probe[:, 2] = 5.0
-    out = model.step(probe, th.tensor(a[:4]), th.Generator().manual_seed(0))
+    out = model.step(probe, th.tensor(a[:4]))
     assert th.isfinite(out.obs).all() and (out.obs[:, :2] - probe[:, :2]).abs().max() < 5.0

@@ -48,7 +48,7 @@ class NaNModel(OnboardModel):
     def reset(self, obs):
         return obs
 
-    def step(self, state, actions, generator=None):
+    def step(self, state, actions, noise=None):
         bad = (th.arange(state.shape[0]) % self.every) == 0
         nxt = th.where(bad[:, None], th.full_like(state, th.nan), state)
         reward = th.where(bad, th.full_like(nxt[:, 0], th.inf), th.zeros_like(nxt[:, 0]))

@@ -20,7 +20,7 @@ class LinearModel(OnboardModel):
     def reset(self, obs):
         return obs
 
-    def step(self, state, actions, generator=None):
+    def step(self, state, actions, noise=None):
         nxt = state + actions
         reward = -(state[:, 0] - self.target).abs()
         if self.nan_candidates:
@@ -31,7 +31,7 @@ class LinearModel(OnboardModel):
         return ModelStep(nxt, nxt, reward, nxt[:, 0] > self.limit)
 
 
-def fixed_policy(obs, generator=None):
+def fixed_policy(obs, noise):
     """Candidate n of every env samples CANDIDATES[n]; the mean action is 0.25."""
     sampled = CANDIDATES.repeat(obs.shape[0] // len(CANDIDATES)).unsqueeze(1)
     return sampled, th.full_like(sampled, 0.25)
@@ -63,7 +63,7 @@ def expected_scores(s0, H, gamma, limit=np.inf):
 @pytest.mark.parametrize("H", [0, 1, 3])
 def test_exact_scores_and_argmax(scorer, H):
     gamma, s0 = 0.9, th.tensor([[0.0], [0.6]])  # two envs, planned together
-    plan = shoot(s0, LinearModel(), fixed_policy, critic, scorer, len(CANDIDATES), H, gamma)
+    plan = shoot(s0, LinearModel(), fixed_policy, critic, scorer, len(CANDIDATES), H, gamma, action_dim=1)
     for b in range(2):
         ref = expected_scores(s0[b, 0].item(), H, gamma)[scorer.__name__]
         np.testing.assert_allclose(plan.scores[b].numpy(), ref, rtol=1e-5, atol=1e-5)
@@ -78,7 +78,7 @@ def test_scorers_disagree_where_the_closed_form_says():
     ref = expected_scores(0.0, 3, 0.9)
     picks = {}
     for scorer in (value_sum, reward_sum):
-        plan = shoot(th.zeros(1, 1), LinearModel(), fixed_policy, critic, scorer, len(CANDIDATES), 3, 0.9)
+        plan = shoot(th.zeros(1, 1), LinearModel(), fixed_policy, critic, scorer, len(CANDIDATES), 3, 0.9, action_dim=1)
         picks[scorer.__name__] = plan.best.item()
         assert picks[scorer.__name__] == int(np.argmax(ref[scorer.__name__]))
     assert picks["value_sum"] != picks["reward_sum"]
@@ -86,7 +86,9 @@ def test_scorers_disagree_where_the_closed_form_says():
 
 def test_termination_masks_terms_after_the_terminal_step():
     limit, H, gamma = 1.2, 3, 0.9
-    plan = shoot(th.zeros(1, 1), LinearModel(limit=limit), fixed_policy, critic, value_sum, len(CANDIDATES), H, gamma)
+    plan = shoot(
+        th.zeros(1, 1), LinearModel(limit=limit), fixed_policy, critic, value_sum, len(CANDIDATES), H, gamma, action_dim=1
+    )
     ref = expected_scores(0.0, H, gamma, limit=limit)["value_sum"]
     np.testing.assert_allclose(plan.scores[0].numpy(), ref, rtol=1e-5, atol=1e-5)
     # Candidate a = 1: s_1 = 1, s_2 = 2 > limit, so steps 0..1 live, steps 2..3 dead.
@@ -95,21 +97,21 @@ def test_termination_masks_terms_after_the_terminal_step():
 
 
 def test_nan_candidates_score_minus_inf_and_all_invalid_falls_back():
-    plan = shoot(th.zeros(2, 1), LinearModel(nan_candidates=(2,)), fixed_policy, critic, value_sum, 5, 2, 0.9)
+    plan = shoot(th.zeros(2, 1), LinearModel(nan_candidates=(2,)), fixed_policy, critic, value_sum, 5, 2, 0.9, action_dim=1)
     assert th.isneginf(plan.scores[:, 2]).all() and th.isfinite(plan.scores[:, [0, 1, 3, 4]]).all()
     assert not plan.valid[:, 2].any() and not plan.fallback.any()
     # No NaN escapes into what D1 would store.
     assert th.isfinite(plan.rollout.next_obs[plan.rollout.ok]).all()
 
     every = LinearModel(nan_candidates=tuple(range(5)))
-    plan = shoot(th.zeros(2, 1), every, fixed_policy, critic, value_sum, 5, 2, 0.9, include_mean=True)
+    plan = shoot(th.zeros(2, 1), every, fixed_policy, critic, value_sum, 5, 2, 0.9, include_mean=True, action_dim=1)
     assert plan.fallback.all() and th.isneginf(plan.scores).all()
     assert th.equal(plan.actions, th.full((2, 1), 0.25))  # the policy's own (mean) action
     assert th.isfinite(plan.actions).all()
 
 
 def test_include_mean_makes_candidate_zero_the_mean_policy():
-    plan = shoot(th.zeros(3, 1), LinearModel(), fixed_policy, critic, value_sum, 5, 2, 0.9, include_mean=True)
+    plan = shoot(th.zeros(3, 1), LinearModel(), fixed_policy, critic, value_sum, 5, 2, 0.9, include_mean=True, action_dim=1)
     assert (plan.rollout.actions[:, :, 0] == 0.25).all()
     assert (plan.rollout.actions[:, :, 1:] == CANDIDATES[1:].view(1, 1, 4, 1)).all()
     assert th.equal(plan.policy_mean, th.full((3, 1), 0.25))  # the mean at s_0, reported for diagnostics
@@ -123,10 +125,51 @@ def test_model_reset_sees_raw_float64_observations_and_networks_float32():
             seen["reset"] = obs.dtype
             return obs.float()
 
-    def policy(obs, generator=None):
+    def policy(obs, noise):
         seen["policy"] = obs.dtype
-        return fixed_policy(obs, generator)
+        return fixed_policy(obs, noise)
 
-    plan = shoot(th.zeros(2, 1, dtype=th.float64), Recording(), policy, critic, value_sum, 5, 1, 0.9)
+    plan = shoot(th.zeros(2, 1, dtype=th.float64), Recording(), policy, critic, value_sum, 5, 1, 0.9, action_dim=1)
     assert seen == {"reset": th.float64, "policy": th.float32}
     assert plan.rollout.obs.dtype == th.float32 and plan.actions.dtype == th.float32
+
+
+class NoisyModel(LinearModel):
+    """s' = s + a + the step's first noise draw: shows which rows got which model draw."""
+
+    noise_dim = 1
+
+    def step(self, state, actions, noise=None):
+        out = super().step(state, actions)
+        shift = noise.repeat_interleave(state.shape[0] // noise.shape[0], dim=0)  # (M, 1)
+        return ModelStep(out.state + shift, out.obs + shift, out.reward, out.terminated)
+
+
+def noise_policy(obs, noise):
+    """The sampled action is the noise itself, so the rollout shows the planner's noise layout."""
+    return noise, th.zeros_like(noise)
+
+
+@pytest.mark.parametrize("common", [True, False])
+def test_common_noise_shares_every_draw_but_the_first_action(common):
+    B, N, H = 2, 4, 3
+    gen = th.Generator().manual_seed(0)
+    plan = shoot(
+        th.zeros(B, 1), NoisyModel(), noise_policy, critic, value_sum, N, H, 0.9, gen, action_dim=1, common_noise=common
+    )
+    acts = plan.rollout.actions[..., 0]  # (H+1, B, N)
+    assert (acts[0] != acts[0, :, :1]).any(dim=1).all()  # first actions differ between candidates
+    same_later = (acts[1:] == acts[1:, :, :1]).all()
+    # The model's draw: next_obs - obs - action is the shift it was given.
+    shift = (plan.rollout.next_obs - plan.rollout.obs - plan.rollout.actions)[..., 0]  # (H+1, B, N)
+    same_model = th.allclose(shift, shift[:, :, :1].expand_as(shift), atol=1e-6)
+    assert same_later == common and same_model == common
+    assert not th.allclose(shift[:, 0], shift[:, 1])  # envs draw their own noise in training
+
+
+def test_batch_invariant_plans_do_not_depend_on_the_other_rows():
+    s0 = th.tensor([[0.0], [0.6], [-0.3]])
+    args = (NoisyModel(), noise_policy, critic, value_sum, 4, 3, 0.9)
+    alone = shoot(s0[1:2], *args, th.Generator().manual_seed(3), action_dim=1, batch_invariant=True)
+    batch = shoot(s0, *args, th.Generator().manual_seed(3), action_dim=1, batch_invariant=True)
+    assert th.equal(alone.scores[0], batch.scores[1]) and th.equal(alone.actions[0], batch.actions[1])

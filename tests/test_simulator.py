@@ -265,16 +265,16 @@ def test_planner_finds_the_only_action_that_keeps_the_pendulum_up():
         survivors.append(alive)
     assert survivors == [[False, True, False, False, False], [False, False, True, False, False]]
 
-    def policy(s, generator=None):
+    def policy(s, noise):
         sampled = candidates.repeat(s.shape[0] // len(candidates)).unsqueeze(1)  # (M, 1)
         return sampled, th.zeros_like(sampled)
 
     sim = SimulatorModel("InvertedPendulum-v5", env.action_space)
     obs_t = th.as_tensor(obs, dtype=th.float32)
-    plan = shoot(obs_t, sim, policy, lambda s, a: th.zeros(s.shape[0]), reward_sum, len(candidates), 0, 0.99)
+    plan = shoot(obs_t, sim, policy, lambda s, a: th.zeros(s.shape[0]), reward_sum, len(candidates), 0, 0.99, action_dim=1)
     assert plan.best.tolist() == [1, 2] and plan.actions[:, 0].tolist() == [1.0, -1.0]
     # With value summation and a constant critic, surviving the first step is what earns the second term.
-    plan = shoot(obs_t, sim, policy, lambda s, a: th.ones(s.shape[0]), value_sum, len(candidates), 1, 0.99)
+    plan = shoot(obs_t, sim, policy, lambda s, a: th.ones(s.shape[0]), value_sum, len(candidates), 1, 0.99, action_dim=1)
     assert plan.best.tolist() == [1, 2]
     assert plan.rollout.terminated[0].tolist() == [[not x for x in alive] for alive in survivors]
 

@@ -34,9 +34,17 @@ class OnboardModel(abc.ABC):
     def reset(self, obs: th.Tensor) -> th.Tensor:
         """(M, S) observations, in the env's dtype (often float64) -> (M, Z) model states."""
 
+    #: Standard normal draws a step consumes per row (0 for a deterministic model). The planner draws them, so it
+    #: decides which rows share them (common random numbers across candidates).
+    noise_dim: int = 0
+
     @abc.abstractmethod
-    def step(self, state: th.Tensor, actions: th.Tensor, generator: th.Generator | None = None) -> ModelStep:
-        """(M, Z) states and (M, A) actions in [-1, 1] -> the next step."""
+    def step(self, state: th.Tensor, actions: th.Tensor, noise: th.Tensor | None = None) -> ModelStep:
+        """(M, Z) states and (M, A) actions in [-1, 1] -> the next step.
+
+        ``noise``: (G, noise_dim) standard normal draws, G dividing M; rows are split into G equal contiguous
+        groups and group g uses ``noise[g]``. None lets a stochastic model draw its own, independently per row.
+        """
 
     def ready(self) -> bool:
         """Whether the planner may use the model yet (a learned model must be trained first)."""

@@ -117,27 +117,44 @@ class ProbabilisticEnsemble(nn.Module):
         mean, logvar = th.baddbmm(layers[-1][1], h, layers[-1][0]).chunk(2, dim=-1)
         return mean, self._bound_logvar(logvar)
 
-    def sample(self, obs: th.Tensor, actions: th.Tensor, generator: th.Generator | None = None) -> tuple[th.Tensor, th.Tensor]:
-        """TS1 sampling: every row draws a random elite at every call.
+    def sample(
+        self, obs: th.Tensor, actions: th.Tensor, noise: th.Tensor | None = None, aleatoric: bool = True
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """TS1 sampling: a random elite per draw, then a Gaussian sample of its prediction.
 
-        The draw is stratified: a random permutation deals the rows out to the K elites in equal shares, so each
-        row's elite is still uniform, and each elite runs on its own rows only, in one batched matmul (instead of
-        every member on every row, E times the work).
-
+        :param noise: (G, 1 + O) standard normal draws for G equal contiguous groups of rows: column 0 picks the
+            group's elite (uniformly, through the normal CDF), the rest is the aleatoric noise. None draws a fresh
+            one per row from torch's global generator.
+        :param aleatoric: False returns the chosen elite's mean prediction
         :return: state delta (M, S) and reward (M,), in raw units.
         """
         x = th.cat([obs, actions], dim=-1)  # (M, D)
         M, K = x.shape[0], len(self.elites)
-        per = -(-M // K)
-        slots = th.randperm(K * per, generator=generator, device=x.device)[:M]  # (M,) row i sits in slot i; elite slot // per
-        h = x.new_zeros(K * per, x.shape[1]).index_copy_(0, slots, x).view(K, per, -1)  # (K, per, D)
+        if noise is None:
+            noise = th.randn(M, 2 + self.obs_dim, device=x.device)
+        G = noise.shape[0]
+        per = M // G
+        pick = (0.5 * (1.0 + th.erf(noise[:, 0] / math.sqrt(2.0))) * K).long().clamp_(0, K - 1)  # (G,) elite slot
         layers, out_std = self._elite_layers()
-        for weight, bias in layers[:-1]:
-            h = F.silu(th.baddbmm(bias, h, weight))
-        head = th.baddbmm(layers[-1][1], h, layers[-1][0]).reshape(K * per, -1)[slots]  # (M, 2 O)
+        if G <= K:
+            # Each group runs its own elite on its own rows: one batched matmul over G gathered weight sets.
+            h = x.view(G, per, -1)  # (G, per, D)
+            for weight, bias in layers[:-1]:
+                h = F.silu(th.baddbmm(bias[pick], h, weight[pick]))
+            head = th.baddbmm(layers[-1][1][pick], h, layers[-1][0][pick]).reshape(M, -1)  # (M, 2 O)
+        else:
+            # Many groups: every elite on every row (K times the work), then each row keeps its own elite's output.
+            h = x.unsqueeze(0).expand(K, M, -1)  # (K, M, D)
+            for weight, bias in layers[:-1]:
+                h = F.silu(th.baddbmm(bias, h, weight))
+            every = th.baddbmm(layers[-1][1], h, layers[-1][0])  # (K, M, 2 O)
+            rows = pick.repeat_interleave(per).view(1, M, 1).expand(1, M, every.shape[-1])
+            head = every.gather(0, rows).squeeze(0)  # (M, 2 O)
         mean, logvar = head.chunk(2, dim=-1)  # (M, O) each: mean in raw units, log-variance normalised
-        noise = th.randn(mean.shape, generator=generator, device=x.device, dtype=mean.dtype)
-        out = mean + (0.5 * self._bound_logvar(logvar)).exp() * out_std * noise  # (M, O)
+        if not aleatoric:
+            return mean[:, : self.obs_dim], mean[:, self.obs_dim]
+        z = noise[:, 1:] if per == 1 else noise[:, 1:].repeat_interleave(per, dim=0)  # (M, O)
+        out = mean + (0.5 * self._bound_logvar(logvar)).exp() * out_std * z  # (M, O)
         return out[:, : self.obs_dim], out[:, self.obs_dim]
 
 
@@ -169,6 +186,9 @@ class EnsembleDynamics(OnboardModel):
         same; fits are warm-started, and the first one, from scratch, may take five times as many
     :param max_train_samples: each fit trains on a fresh random subset of D2 of at most this size, which bounds
         the cost of a fit on long runs; None uses all of D2 every time
+    :param bootstrap: each member trains on its own bootstrap resample of the training split (drawn once per fit)
+        instead of a reshuffle of the same data
+    :param aleatoric_noise: imagined steps sample the chosen elite's Gaussian; False uses its mean prediction
     """
 
     def __init__(
@@ -190,11 +210,29 @@ class EnsembleDynamics(OnboardModel):
         patience: int = 5,
         updates_per_fit: int = 100,
         max_train_samples: int | None = 10_000,
+        bootstrap: bool = False,
+        aleatoric_noise: bool = True,
     ) -> None:
-        if not 0.0 < holdout_ratio < 1.0:
-            raise ValueError(f"dynamics_kwargs: holdout_ratio must be in (0, 1), got {holdout_ratio}")
-        if min(batch_size, max_epochs, patience, updates_per_fit) < 1:
-            raise ValueError("dynamics_kwargs: batch_size, max_epochs, patience and updates_per_fit must be >= 1")
+        if isinstance(holdout_ratio, bool) or not isinstance(holdout_ratio, (int, float)) or not 0.0 < holdout_ratio < 1.0:
+            raise ValueError(f"dynamics_kwargs: holdout_ratio must be in (0, 1), got {holdout_ratio!r}")
+        integers = dict(
+            n_members=n_members,
+            n_elites=n_elites,
+            hidden_size=hidden_size,
+            n_layers=n_layers,
+            batch_size=batch_size,
+            max_holdout=max_holdout,
+            max_epochs=max_epochs,
+            patience=patience,
+            updates_per_fit=updates_per_fit,
+            max_train_samples=1 if max_train_samples is None else max_train_samples,
+        )
+        for name, value in integers.items():
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"dynamics_kwargs: {name} must be an integer >= 1, got {value!r}")
+        for name, value, low_ok in (("learning_rate", learning_rate, False), ("weight_decay", weight_decay, True)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (value >= 0 if low_ok else value > 0):
+                raise ValueError(f"dynamics_kwargs: {name} must be a number {'>= 0' if low_ok else '> 0'}, got {value!r}")
         self.ensemble = ProbabilisticEnsemble(obs_dim, action_dim, n_members, n_elites, hidden_size, n_layers).to(device)
         self.optimizer = th.optim.Adam(
             self.ensemble.parameters(), lr=learning_rate, weight_decay=weight_decay, fused=fused_adam_supported(device) or None
@@ -203,15 +241,28 @@ class EnsembleDynamics(OnboardModel):
         self.batch_size, self.holdout_ratio, self.max_holdout = batch_size, holdout_ratio, max_holdout
         self.max_epochs, self.patience, self.max_train_samples = max_epochs, patience, max_train_samples
         self.updates_per_fit = updates_per_fit
+        self.bootstrap, self.aleatoric_noise = bool(bootstrap), bool(aleatoric_noise)
         self.last_losses: dict[str, float] = {}
+        #: (mean, std) of a VecNormalize the agent's observations went through, set by the agent before planning:
+        #: the termination functions read raw observations (obs * std + mean). None: observations are raw.
+        self.obs_normalization: tuple[th.Tensor, th.Tensor] | None = None
 
     def reset(self, obs: th.Tensor) -> th.Tensor:
         return obs.to(self.ensemble.in_mean.dtype)
 
-    def step(self, state: th.Tensor, actions: th.Tensor, generator: th.Generator | None = None) -> ModelStep:
-        delta, reward = self.ensemble.sample(state, actions, generator)
+    @property
+    def noise_dim(self) -> int:  # type: ignore[override]
+        return self.ensemble.obs_dim + 2  # the elite choice, then S + 1 aleatoric draws
+
+    def step(self, state: th.Tensor, actions: th.Tensor, noise: th.Tensor | None = None) -> ModelStep:
+        delta, reward = self.ensemble.sample(state, actions, noise, self.aleatoric_noise)
         next_obs = state + delta  # (M, S)
-        return ModelStep(next_obs, next_obs, reward, self.termination_fn(state, actions, next_obs))
+        if self.obs_normalization is None:
+            terminated = self.termination_fn(state, actions, next_obs)
+        else:
+            mean, std = self.obs_normalization
+            terminated = self.termination_fn(state * std + mean, actions, next_obs * std + mean)
+        return ModelStep(next_obs, next_obs, reward, terminated)
 
     def ready(self) -> bool:
         return bool(self.ensemble.n_fits > 0)
@@ -253,13 +304,19 @@ class EnsembleDynamics(OnboardModel):
                 return ((mean - y_hold) ** 2).mean(dim=(1, 2))  # (E,)
 
         best, since_best, epochs, train_loss = holdout_mse(), 0, 0, float("nan")
-        budget = self.updates_per_fit * (5 if int(model.n_fits) == 0 else 1)
+        first = int(model.n_fits) == 0
+        budget = self.updates_per_fit * (5 if first else 1)
+        # The first fit, from scratch, is bounded by its update budget and patience, not by max_epochs: on the
+        # first 1000 samples an epoch is a handful of updates.
+        max_epochs = budget if first else self.max_epochs
+        # (E, n_train) each member's sample of the training split: a bootstrap resample, or the split itself
+        members = train[th.randint(n_train, (E, n_train), device=device)] if self.bootstrap else train.expand(E, -1)
         updates = 0
-        for _ in range(self.max_epochs):
+        for _ in range(max_epochs):
             if updates >= budget:
                 break
-            # Each member sees its own shuffle of the training split (bootstrap-like diversity).
-            perm = train[th.argsort(th.rand(E, n_train, device=device), dim=1)]  # (E, n_train)
+            # Each member sees its own shuffle of its sample.
+            perm = members.gather(1, th.argsort(th.rand(E, n_train, device=device), dim=1))  # (E, n_train)
             losses = []
             for start in range(0, n_train, self.batch_size):
                 idx = perm[:, start : start + self.batch_size]  # (E, b)
@@ -303,6 +360,13 @@ class EnsembleDynamics(OnboardModel):
             return
         n_envs = replay_buffer.n_envs
         flat = np.arange(size * n_envs)
+        if replay_buffer.optimize_memory_usage:
+            # observations[t + 1] is the next observation only within an episode: at an episode's end it holds the
+            # next episode's reset observation, and once the ring is full, row ``pos`` was just overwritten.
+            valid = replay_buffer.dones[:size].reshape(-1) == 0
+            if replay_buffer.full:
+                valid[replay_buffer.pos * n_envs : (replay_buffer.pos + 1) * n_envs] = False
+            flat = flat[valid]
         if self.max_train_samples is not None and flat.size > self.max_train_samples:
             flat = np.random.choice(flat, self.max_train_samples, replace=False)
         t, e = flat // n_envs, flat % n_envs

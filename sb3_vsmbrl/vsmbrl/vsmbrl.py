@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import inspect
 import time
+import warnings
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -70,6 +71,16 @@ def _check_kwargs(cls: type, kwargs: dict[str, Any], fixed: tuple[str, ...]) -> 
         raise ValueError(f"dynamics_kwargs: {unknown} are not settings of {cls.__name__}; it takes {allowed}")
 
 
+def _finite_actions(actions: np.ndarray) -> np.ndarray:
+    """The actions, unless one is not finite: then a clear error, since the env must never get one."""
+    if not np.isfinite(actions).all():
+        raise ValueError(
+            "the policy's action is not finite: the actor's weights or outputs hold NaN or inf (no candidate or "
+            "fallback action was finite); no action was sent to the env"
+        )
+    return actions
+
+
 def _flat_dim(space: spaces.Space) -> int:
     assert space.shape is not None
     return int(np.prod(space.shape))
@@ -83,6 +94,49 @@ def _check_spaces(observation_space: spaces.Space, action_space: spaces.Space) -
             "env: the on-board model needs a flat gymnasium.spaces.Box observation space of shape (S,); "
             f"got {observation_space} (Dict and image observations are not supported: flatten them with a wrapper)"
         )
+
+
+def _is_int(value: Any) -> bool:
+    return not isinstance(value, bool) and isinstance(value, (int, np.integer))
+
+
+def check_settings(**settings: Any) -> None:
+    """Check VSMBRL's own settings; run by the constructor and again by ``_setup_model`` (so ``load`` with
+    overrides checks them too).
+
+    :raises ValueError: naming the argument
+    """
+    for name, low in (("n_trajectories", 1), ("horizon", 0), ("model_learning_starts", 0), ("model_train_freq", 1)):
+        value = settings[name]
+        if not _is_int(value) or value < low:
+            raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    for name, low in (("imagined_buffer_size", 1), ("imagined_batch_size", 1), ("imagined_warmup", 0)):
+        value = settings[name]
+        if not _is_int(value) or value < low:
+            raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    per_step = settings["imagined_updates_per_step"]
+    if per_step is not None and (not _is_int(per_step) or per_step < 0):
+        raise ValueError(f"imagined_updates_per_step must be None or an integer >= 0, got {per_step!r}")
+    if settings["imagined_batch_size"] > settings["imagined_buffer_size"]:
+        raise ValueError(
+            f"imagined_batch_size={settings['imagined_batch_size']} is larger than imagined_buffer_size="
+            f"{settings['imagined_buffer_size']}: D1 could never fill a minibatch and no imagined update would run"
+        )
+    gamma = settings["gamma"]
+    if isinstance(gamma, bool) or not isinstance(gamma, (int, float, np.floating)) or not 0.0 <= gamma < 1.0:
+        raise ValueError(f"gamma must be a number in [0, 1), got {gamma!r}")
+    get_scorer(settings["scoring"])
+    if settings["dynamics"] not in DYNAMICS:
+        raise ValueError(f"dynamics={settings['dynamics']!r} is unknown: use one of {list(DYNAMICS)}")
+    if settings["q_reduction"] not in ("min", "mean"):
+        raise ValueError(f"q_reduction={settings['q_reduction']!r} is unknown: use 'min' or 'mean'")
+    if not isinstance(settings["common_noise"], bool):
+        raise ValueError(f"common_noise must be True or False, got {settings['common_noise']!r}")
+    if settings["planning"] and settings["use_sde"]:
+        raise ValueError("use_sde=True is not supported with planning=True: the planner draws its own Gaussian noise")
+    termination_fn = settings["termination_fn"]
+    if termination_fn is not None and not callable(termination_fn):
+        raise ValueError(f"termination_fn must be a callable (obs, actions, next_obs) -> bool tensor, got {termination_fn!r}")
 
 
 class VSMBRL(SAC):
@@ -109,6 +163,11 @@ class VSMBRL(SAC):
     :param imagined_buffer_size: capacity of D1
     :param imagined_updates_per_step: critic updates from D1 per SAC gradient step; None means N (the paper)
     :param imagined_batch_size: minibatch size of those updates; None means ``batch_size``
+    :param imagined_warmup: env steps after the model's first fit over which the imagined updates per SAC update
+        ramp up linearly from 0 to ``imagined_updates_per_step``; 0 starts them all at once (the paper)
+    :param common_noise: common random numbers: the N candidates of an env share the policy noise of a_1..a_H and
+        the model's draws, so they differ by their first action (see :func:`sb3_vsmbrl.planning.shoot`); False
+        draws independent noise for every candidate and step
     :param termination_fn: ``(obs, actions, next_obs) -> bool tensor`` for learned-model rollouts; None looks the
         env id up in :mod:`sb3_vsmbrl.envs.termination`
     :param env_id: registered id of the env, used to pick the termination function and the simulator; inferred
@@ -157,6 +216,8 @@ class VSMBRL(SAC):
         imagined_buffer_size: int = 100_000,
         imagined_updates_per_step: int | None = None,
         imagined_batch_size: int | None = None,
+        imagined_warmup: int = 0,
+        common_noise: bool = True,
         termination_fn: TerminationFn | None = None,
         env_id: str | None = None,
         dynamics_kwargs: dict[str, Any] | None = None,
@@ -169,31 +230,24 @@ class VSMBRL(SAC):
         _init_setup_model: bool = True,
     ):
         # Every check runs before SAC builds anything, so bad input costs nothing.
-        for name, value, low in (("n_trajectories", n_trajectories, 1), ("horizon", horizon, 0)):
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-                raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
-        if not 0.0 <= gamma < 1.0:
-            raise ValueError(f"gamma must be in [0, 1), got {gamma!r}")
-        get_scorer(scoring)
-        if dynamics not in DYNAMICS:
-            raise ValueError(f"dynamics={dynamics!r} is unknown: use one of {list(DYNAMICS)}")
-        if q_reduction not in ("min", "mean"):
-            raise ValueError(f"q_reduction={q_reduction!r} is unknown: use 'min' or 'mean'")
-        for name, value, low in (
-            ("model_learning_starts", model_learning_starts, 0),
-            ("model_train_freq", model_train_freq, 1),
-            ("imagined_buffer_size", imagined_buffer_size, 1),
-            ("imagined_updates_per_step", 0 if imagined_updates_per_step is None else imagined_updates_per_step, 0),
-            ("imagined_batch_size", 1 if imagined_batch_size is None else imagined_batch_size, 1),
-        ):
-            if value < low:
-                raise ValueError(f"{name} must be >= {low}, got {value!r}")
-        if planning and use_sde:
-            raise ValueError("use_sde=True is not supported with planning=True: the planner draws its own Gaussian noise")
-        if termination_fn is not None and not callable(termination_fn):
-            raise ValueError(
-                f"termination_fn must be a callable (obs, actions, next_obs) -> bool tensor, got {termination_fn!r}"
-            )
+        check_settings(
+            n_trajectories=n_trajectories,
+            horizon=horizon,
+            gamma=gamma,
+            scoring=scoring,
+            dynamics=dynamics,
+            q_reduction=q_reduction,
+            model_learning_starts=model_learning_starts,
+            model_train_freq=model_train_freq,
+            imagined_buffer_size=imagined_buffer_size,
+            imagined_updates_per_step=imagined_updates_per_step,
+            imagined_batch_size=imagined_batch_size if imagined_batch_size is not None else batch_size,
+            imagined_warmup=imagined_warmup,
+            planning=planning,
+            use_sde=use_sde,
+            termination_fn=termination_fn,
+            common_noise=common_noise,
+        )
         if isinstance(env, str):
             env_id = env_id or env
             env = maybe_make_env(env, verbose)
@@ -242,6 +296,8 @@ class VSMBRL(SAC):
         self.imagined_buffer_size = imagined_buffer_size
         self.imagined_updates_per_step = imagined_updates_per_step
         self.imagined_batch_size = imagined_batch_size
+        self.imagined_warmup = imagined_warmup
+        self.common_noise = common_noise
         self.termination_fn = termination_fn
         self.env_id = env_id
         self.dynamics_kwargs = dynamics_kwargs or {}
@@ -249,7 +305,29 @@ class VSMBRL(SAC):
             self._setup_model()
 
     # ------------------------------------------------------------------ setup
+    def _settings(self) -> dict[str, Any]:
+        return dict(
+            n_trajectories=self.n_trajectories,
+            horizon=self.horizon,
+            gamma=self.gamma,
+            scoring=self.scoring,
+            dynamics=self.dynamics,
+            q_reduction=self.q_reduction,
+            model_learning_starts=self.model_learning_starts,
+            model_train_freq=self.model_train_freq,
+            imagined_buffer_size=self.imagined_buffer_size,
+            imagined_updates_per_step=self.imagined_updates_per_step,
+            imagined_batch_size=self.imagined_batch_size if self.imagined_batch_size is not None else self.batch_size,
+            imagined_warmup=self.imagined_warmup,
+            planning=self.planning,
+            use_sde=self.use_sde,
+            termination_fn=self.termination_fn,
+            common_noise=self.common_noise,
+        )
+
     def _setup_model(self) -> None:
+        # Again here: ``load(path, **overrides)`` sets attributes without going through the constructor.
+        check_settings(**self._settings())
         super()._setup_model()
         if self.planning:
             self._fuse_adam()
@@ -262,10 +340,16 @@ class VSMBRL(SAC):
         self._plan_seed = 0 if self.seed is None else int(self.seed)
         self._train_generator = th.Generator(device=self.device)
         self._train_generator.manual_seed(self._plan_seed if self.seed is not None else int(th.randint(2**62, ()).item()))
+        # What the schedule and the counters need survives save -> load (``load`` sets these before calling here).
+        rng_state = self.__dict__.pop("_train_rng_state", None)
+        if rng_state is not None:
+            self._train_generator.set_state(rng_state)
         self._collecting = False
-        self._last_model_fit = -(10**18)
+        self._last_model_fit: int = getattr(self, "_last_model_fit", -(10**18))
+        self._first_model_fit: int | None = getattr(self, "_first_model_fit", None)
         self._announced_ready: bool | None = None
-        self.plan_stats = {"calls": 0, "invalid_candidates": 0, "fallbacks": 0}
+        self._warned_fallback = False
+        self.plan_stats: dict[str, int] = getattr(self, "plan_stats", {"calls": 0, "invalid_candidates": 0, "fallbacks": 0})
         self._fast_nets: tuple[Any, ...] | None = None
 
     def _fuse_adam(self) -> None:
@@ -355,15 +439,14 @@ class VSMBRL(SAC):
     def _planner_fns(self) -> tuple[PolicyFn, ValueFn]:
         """The planner's policy and value functions, resolved once per :meth:`plan` call (not per horizon step).
 
-        ``policy_fn``: (M, S) -> sampled and mean squashed-Gaussian actions (M, A), with noise from the generator;
+        ``policy_fn``: (M, S), (M, A) standard normal noise -> sampled and mean squashed-Gaussian actions (M, A);
         ``value_fn``: (M, S), (M, A) -> (M,) the twin critics reduced by ``q_reduction``.
         """
         actor_fn, critics_fn = self._nets()
         use_min = self.q_reduction == "min"
 
-        def policy_fn(obs: th.Tensor, generator: th.Generator | None) -> tuple[th.Tensor, th.Tensor]:
+        def policy_fn(obs: th.Tensor, noise: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
             mean, log_std = actor_fn(obs)
-            noise = th.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
             return th.tanh(mean + log_std.exp() * noise), th.tanh(mean)
 
         def value_fn(obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
@@ -381,6 +464,7 @@ class VSMBRL(SAC):
         else:
             generator = self._train_generator
         policy_fn, value_fn = self._planner_fns()
+        self._sync_normalization()
         return shoot(
             obs,
             self.dynamics_model,
@@ -392,7 +476,24 @@ class VSMBRL(SAC):
             self.gamma,
             generator=generator,
             include_mean=deterministic,
+            action_dim=_flat_dim(self.action_space),
+            common_noise=self.common_noise,
+            # A deterministic action is a function of its own observation, not of the rest of the batch.
+            batch_invariant=deterministic,
         )
+
+    def _sync_normalization(self) -> None:
+        """Hand the learned model the VecNormalize statistics, so its termination functions read raw observations."""
+        model, vec_normalize = self.dynamics_model, self._vec_normalize_env
+        if not hasattr(model, "obs_normalization"):
+            return
+        if vec_normalize is None or not vec_normalize.norm_obs:
+            model.obs_normalization = None  # type: ignore[union-attr]
+            return
+        rms = vec_normalize.obs_rms
+        mean = th.as_tensor(rms.mean, dtype=th.float32, device=self.device)
+        std = th.as_tensor(np.sqrt(rms.var + vec_normalize.epsilon), dtype=th.float32, device=self.device)
+        model.obs_normalization = (mean, std)  # type: ignore[union-attr]
 
     def _announce(self, ready: bool) -> None:
         if self._announced_ready is ready:
@@ -414,13 +515,20 @@ class VSMBRL(SAC):
         episode_start: np.ndarray | None = None,
         deterministic: bool = False,
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
-        """Plan an action for each observation; falls back to SAC's policy while the model is not ready."""
+        """Plan an action for each observation; falls back to SAC's policy while the model is not ready.
+
+        :raises ValueError: when an observation is not finite, or the policy's own action is not (non-finite
+            network weights): no non-finite action ever reaches the env
+        """
+        if isinstance(observation, np.ndarray) and not np.isfinite(observation).all():
+            raise ValueError(f"observation: not finite ({np.count_nonzero(~np.isfinite(observation))} non-finite entries)")
         model = self.dynamics_model
         if model is None or not model.ready():
             if self._collecting and model is not None:
                 self._announce(False)
                 self.logger.record("planner/active", 0.0)
-            return self.policy.predict(observation, state, episode_start, deterministic)
+            actions, state = self.policy.predict(observation, state, episode_start, deterministic)
+            return _finite_actions(actions), state
         if self.policy.training:
             self.policy.set_training_mode(False)
         obs_tensor, vectorized = self.policy.obs_to_tensor(observation)
@@ -437,7 +545,7 @@ class VSMBRL(SAC):
             self._log_plan(plan, elapsed)
         shape = self.action_space.shape
         assert shape is not None
-        actions = plan.actions.cpu().numpy().reshape((-1, *shape))
+        actions = _finite_actions(plan.actions.cpu().numpy().reshape((-1, *shape)))
         actions = np.clip(self.policy.unscale_action(actions), self.action_space.low, self.action_space.high)  # type: ignore[attr-defined]
         if not vectorized:
             actions = actions.squeeze(axis=0)
@@ -453,7 +561,15 @@ class VSMBRL(SAC):
     def _count(self, plan: Plan) -> None:
         self.plan_stats["calls"] += 1
         self.plan_stats["invalid_candidates"] += int((~plan.valid).sum())
-        self.plan_stats["fallbacks"] += int(plan.fallback.sum())
+        fallbacks = int(plan.fallback.sum())
+        self.plan_stats["fallbacks"] += fallbacks
+        if fallbacks and not self._warned_fallback:
+            self._warned_fallback = True
+            warnings.warn(
+                "VSMBRL: every candidate of a plan scored -inf or NaN (non-finite model outputs, Q-values or scores), "
+                "so the policy's own action was used; this is counted in planner/fallbacks and warned only once",
+                stacklevel=3,
+            )
 
     def _log_plan(self, plan: Plan, elapsed: float) -> None:
         log = self.logger
@@ -492,13 +608,44 @@ class VSMBRL(SAC):
         ):
             self.dynamics_model.fit(self.replay_buffer, self.logger, self._vec_normalize_env)
             self._last_model_fit = self.num_timesteps
+            if self._first_model_fit is None:
+                self._first_model_fit = self.num_timesteps
+
+    def _store_transition(
+        self,
+        replay_buffer: Any,
+        buffer_action: np.ndarray,
+        new_obs: np.ndarray | dict[str, np.ndarray],
+        reward: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        """SAC's, after checking that nothing non-finite would enter the replay buffer (stricter than SB3)."""
+        ends = zip(dones, infos, strict=True)
+        terminal = [info["terminal_observation"] for done, info in ends if done and "terminal_observation" in info]
+        for name, value in (("observation", new_obs), ("terminal observation", terminal), ("reward", reward)):
+            if not np.isfinite(np.asarray(value, dtype=np.float64)).all():
+                raise ValueError(
+                    f"env: returned a non-finite {name} at step {self.num_timesteps}; nothing of this step was stored "
+                    "(wrap the env in stable_baselines3.common.vec_env.VecCheckNan to find where it comes from)"
+                )
+        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)  # type: ignore[arg-type]
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         super().train(gradient_steps, batch_size)
         if self.dynamics_model is None:
             return
+        self._train_critic_imagined(self.n_imagined_updates(gradient_steps), self.imagined_batch_size or batch_size)
+
+    def n_imagined_updates(self, gradient_steps: int) -> int:
+        """Imagined critic updates for ``gradient_steps`` SAC updates: N each (paper §III-B), or
+        ``imagined_updates_per_step``, ramped up over ``imagined_warmup`` env steps after the model's first fit."""
         per_step = self.n_trajectories if self.imagined_updates_per_step is None else self.imagined_updates_per_step
-        self._train_critic_imagined(per_step * gradient_steps, self.imagined_batch_size or batch_size)
+        if self.imagined_warmup > 0:
+            since = -1 if self._first_model_fit is None else self.num_timesteps - self._first_model_fit
+            share = min(max(since, 0) / self.imagined_warmup, 1.0)
+            return round(per_step * gradient_steps * share)
+        return per_step * gradient_steps
 
     def _train_critic_imagined(self, n_updates: int, batch_size: int) -> None:
         """``n_updates`` critic-only SAC updates on D1 (paper §III-B); targets use the model's reward and termination.
@@ -562,13 +709,57 @@ class VSMBRL(SAC):
             "_collecting",
             "_announced_ready",
             "_fast_nets",
+            "_warned_fallback",
         ]
+
+    def save(self, path: Any, exclude: Any = None, include: Any = None) -> None:
+        # The training generator's state goes with the zip, so a resumed run draws what an uninterrupted one would.
+        self._train_rng_state = self._train_generator.get_state()
+        try:
+            super().save(path, exclude=exclude, include=include)
+        finally:
+            del self._train_rng_state
+
+    @classmethod
+    def load(cls: type[SelfVSMBRL], path: Any, env: GymEnv | None = None, **kwargs: Any) -> SelfVSMBRL:  # type: ignore[override]
+        """SB3's ``load``, after checking that the zip holds a VSMBRL model (a SAC zip would fail deep inside)."""
+        _check_is_vsmbrl_zip(path)
+        return super().load(path, env=env, **kwargs)
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts, tensors = super()._get_torch_save_params()
         if self.dynamics_model is not None and hasattr(self.dynamics_model, "ensemble"):
             state_dicts = [*state_dicts, "dynamics_model.ensemble", "dynamics_model.optimizer"]
         return state_dicts, tensors
+
+
+def _check_is_vsmbrl_zip(path: Any) -> None:
+    """A clear error when ``path`` is a zip of another SB3 algorithm (SAC's has no planner settings)."""
+    import io
+    import json
+    import pathlib
+    import zipfile
+
+    if isinstance(path, (str, pathlib.Path)):
+        path = pathlib.Path(path)
+        if not path.exists() and path.with_suffix(".zip").exists():
+            path = path.with_suffix(".zip")
+        if not path.exists():
+            return  # SB3 raises its own FileNotFoundError
+    try:
+        with zipfile.ZipFile(path) as archive:
+            data = json.loads(archive.read("data"))
+    except (zipfile.BadZipFile, KeyError, ValueError, OSError):
+        return  # not a readable SB3 zip: SB3's own error says so
+    finally:
+        if isinstance(path, io.IOBase) and path.seekable():
+            path.seek(0)
+    if "n_trajectories" not in data:
+        policy = data.get("policy_class", {}).get(":serialized:", "") if isinstance(data.get("policy_class"), dict) else ""
+        raise ValueError(
+            f"path: {path} is not a VSMBRL model (it has no planner settings; saved by another SB3 algorithm"
+            f"{', e.g. SAC' if policy else ''}): load it with that algorithm's load()"
+        )
 
 
 def scorer_disagreement(plan: Plan, gamma: float) -> dict[str, float]:
