@@ -136,7 +136,9 @@ def test_cli_filters_and_dispatch(tmp_path, capsys):
 
 
 def _curve(method, seed, returns, steps=(0, 50, 100)):
-    spec = make_spec(SMOKE, SMOKE.envs[0], method, seed, n_timesteps=steps[-1])
+    # Any variant a test names is a harmless one.
+    variant = learn.split_variant(method)[1]
+    spec = make_spec(SMOKE, SMOKE.envs[0], method, seed, n_timesteps=steps[-1], variants={variant: {"tau": 0.01}})
     return report.Curve(spec, np.array(steps, dtype=float), np.array(returns, dtype=float), 1.0)
 
 
@@ -182,3 +184,95 @@ def test_the_committed_cpu_sweep_rebuilds_its_table(tmp_path):
     assert [s for s in specs if not learn.is_done(tmp_path / s.relpath, s)] == []
     assert (tmp_path / "table.md").read_text() == (committed / "table.md").read_text()
     assert (tmp_path / "summary.csv").read_text() == (committed / "summary.csv").read_text()
+
+
+def test_variants_are_methods_of_their_own():
+    variants = dict(
+        [
+            learn.parse_variant('d1off={"imagined_updates_per_step": 0}'),
+            learn.parse_variant('fit500={"dynamics_kwargs": {"updates_per_fit": 500}, "horizon": 3}'),
+        ]
+    )
+    args = learn.build_parser().parse_args(["--methods", "sac,value_sum-ensemble,reward_sum-simulator+d1off"])
+    assert learn.select_methods(args, ["d1off", "fit500"]) == [
+        "sac",
+        "value_sum-ensemble",
+        "value_sum-ensemble+d1off",
+        "value_sum-ensemble+fit500",
+        "reward_sum-simulator+d1off",  # named alone: stays alone
+    ]
+    assert parse_method("value_sum-ensemble+fit500") == parse_method("value_sum-ensemble")
+    specs = plan_runs(SMOKE, methods=["value_sum-ensemble", "value_sum-ensemble+fit500"], seeds=[0], variants=variants)
+    plain, fit500 = specs
+    assert fit500.relpath == Path("runs", SMOKE.envs[0].env_id, "value_sum-ensemble+fit500", "seed0")
+    assert fit500.fingerprint() != plain.fingerprint() and fit500.algo == "vsmbrl"
+    # The variant's dynamics_kwargs are merged key by key into the preset's, not put in their place.
+    assert fit500.kwargs["dynamics_kwargs"] == {**plain.kwargs["dynamics_kwargs"], "updates_per_fit": 500}
+    assert fit500.kwargs["horizon"] == 3 and plain.kwargs["horizon"] == 2
+    assert {k: v for k, v in fit500.kwargs.items() if k not in ("dynamics_kwargs", "horizon")} == {
+        k: v for k, v in plain.kwargs.items() if k not in ("dynamics_kwargs", "horizon")
+    }
+    d1off = make_spec(SMOKE, SMOKE.envs[0], "reward_value-simulator+d1off", 1, variants=variants)
+    assert d1off.kwargs["imagined_updates_per_step"] == 0 and "dynamics_kwargs" not in d1off.kwargs
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("d1off={imagined_updates_per_step: 0}", "'d1off': bad JSON"),
+        ("d1off=[1, 2]", "'d1off': the JSON must be an object"),
+        ('d1off={"dynamics_kwargs": 3}', "'d1off': dynamics_kwargs must be an object"),
+        ('no name={"horizon": 3}', "write NAME=JSON"),
+        ('{"horizon": 3}', "write NAME=JSON"),
+    ],
+)
+def test_bad_variants_are_errors_naming_them(text, message):
+    with pytest.raises(ValueError, match=message):
+        learn.parse_variant(text)
+
+
+def test_variant_settings_are_checked_against_the_constructors(capsys):
+    typo = {"typo": {"imagined_update_per_step": 0}}
+    with pytest.raises(ValueError, match=r"--variant 'typo': \['imagined_update_per_step'\]"):
+        make_spec(SMOKE, SMOKE.envs[0], "value_sum-ensemble+typo", 0, variants=typo)
+    with pytest.raises(ValueError, match=r"--variant 'sc': \['scoring'\]"):
+        make_spec(SMOKE, SMOKE.envs[0], "value_sum-ensemble+sc", 0, variants={"sc": {"scoring": "reward_sum"}})
+    fit = {"fit": {"dynamics_kwargs": {"updates_per_fit": 10}}}
+    with pytest.raises(ValueError, match=r"--variant 'fit': dynamics_kwargs \['updates_per_fit'\] .* SimulatorModel"):
+        make_spec(SMOKE, SMOKE.envs[0], "value_sum-simulator+fit", 0, variants=fit)
+    with pytest.raises(ValueError, match="no variant 'fit'; define it with --variant fit=JSON"):
+        make_spec(SMOKE, SMOKE.envs[0], "value_sum-ensemble+fit", 0)
+    with pytest.raises(ValueError, match="SAC has no variants"):
+        parse_method("sac+fit")
+    # On the command line the same errors end the command before any run starts.
+    with pytest.raises(SystemExit, match="learn: --variant 'fit': dynamics_kwargs"):
+        learn.main(["--preset", "smoke", "--list", "--variant", 'fit={"dynamics_kwargs": {"updates_per_fit": 10}}'])
+    with pytest.raises(SystemExit, match="learn: --variant 'd1' is given twice"):
+        learn.main(["--preset", "smoke", "--list", "--variant", "d1={}", "--variant", "d1={}"])
+
+
+def test_variants_on_the_command_line_list_and_aggregate(tmp_path, capsys):
+    argv = ["--preset", "smoke", "--list", "--seeds", "0", "--out", str(tmp_path), "--dynamics", "ensemble"]
+    assert learn.main([*argv, "--variant", 'd1off={"imagined_updates_per_step": 0}']) == 0
+    listed = [line.split()[2] for line in capsys.readouterr().out.strip().splitlines()]
+    assert listed == [
+        "sac",
+        "value_sum-ensemble",
+        "value_sum-ensemble+d1off",
+        "reward_value-ensemble",
+        "reward_value-ensemble+d1off",
+        "reward_sum-ensemble",
+        "reward_sum-ensemble+d1off",
+    ]
+    # In the table a variant is a row of its own under its env's; in summary.csv, rows of its own methods.
+    curves = [
+        _curve("sac", 0, [0, 10, 20]),
+        _curve("value_sum-ensemble", 0, [0, 100, 100]),
+        _curve("value_sum-ensemble+d1off", 0, [0, 50, 60]),
+    ]
+    table = "\n".join(report.markdown_table(report.summarize(curves), "final", {}))
+    env_id = SMOKE.envs[0].env_id
+    assert f"| {env_id} | 100 | 1 | 20.0 | n/a (not found) | not run |" in table
+    assert f"| {env_id} +d1off | 100 | 1 | - | - | not run | - | not run | - | 60.0 | - | - |" in table
+    png = report.plot_curves(curves, env_id, tmp_path / "c.png")
+    assert png.stat().st_size > 10_000

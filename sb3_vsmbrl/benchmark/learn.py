@@ -24,10 +24,11 @@ import hashlib
 import json
 import os
 import platform
+import re
 import sys
 import time
 import traceback
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
@@ -56,24 +57,68 @@ EVAL_FIELDS = (
     "train_time_s",
     "eval_time_s",
 )
+#: Between a method and its variant's name: ``value_sum-ensemble+d1off`` (``--variant``).
+VARIANT_SEP = "+"
+_VARIANT_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
 #: YAML keys that are not constructor arguments and that the harness reads itself.
 _HARNESS_KEYS = ("n_timesteps", "policy")
 
 assert set(SCORINGS) <= set(SCORERS), "the benchmark's scorings must be registered scorers"
 
 
+def split_variant(method: str) -> tuple[str, str | None]:
+    """``"value_sum-ensemble+d1off"`` -> ``("value_sum-ensemble", "d1off")``; a plain name -> ``(name, None)``."""
+    base, sep, variant = method.partition(VARIANT_SEP)
+    return base, (variant if sep else None)
+
+
 def parse_method(method: str) -> tuple[str, str | None, str | None]:
     """``"sac"`` -> ``("sac", None, None)``; ``"value_sum-ensemble"`` -> ``("vsmbrl", "value_sum", "ensemble")``.
 
-    :param method: a name from :data:`METHODS`
+    A variant (``value_sum-ensemble+d1off``, see :func:`parse_variant`) parses as its base method.
+
+    :param method: a name from :data:`METHODS`, or a VSMBRL one with ``+VARIANT``
     :raises ValueError: for an unknown name
     """
-    if method == "sac":
+    base, variant = split_variant(method)
+    if variant is not None and not _VARIANT_NAME.fullmatch(variant):
+        raise ValueError(f"method {method!r}: a variant name is letters, digits, '_', '.' and '-'")
+    if base == "sac":
+        if variant is not None:
+            raise ValueError(f"method {method!r}: SAC has no variants (they are VSMBRL settings)")
         return "sac", None, None
-    scoring, _, dynamics = method.rpartition("-")
+    scoring, _, dynamics = base.rpartition("-")
     if scoring not in SCORINGS or dynamics not in DYNAMICS:
-        raise ValueError(f"unknown method {method!r}: use one of {list(METHODS)}")
+        raise ValueError(f"unknown method {method!r}: use one of {list(METHODS)}, optionally with +VARIANT")
     return "vsmbrl", scoring, dynamics
+
+
+#: Keys a variant may not set: they name the method or the run, which a variant keeps.
+_VARIANT_FIXED = ("scoring", "dynamics", "planning", "seed", "env_id", "policy", "env")
+
+
+def parse_variant(text: str) -> tuple[str, dict[str, Any]]:
+    """One ``--variant NAME=JSON``: ``d1off={"imagined_updates_per_step": 0}`` -> ``("d1off", {...})``.
+
+    The JSON object holds VSMBRL constructor arguments that replace the method's own; its ``dynamics_kwargs``, if
+    any, are merged key by key into the method's. The keys are checked against the constructors in
+    :func:`make_spec`, where the on-board model is known.
+
+    :raises ValueError: naming the variant, for a bad name or JSON that is not an object
+    """
+    name, sep, payload = text.partition("=")
+    name = name.strip()
+    if not sep or not _VARIANT_NAME.fullmatch(name):
+        raise ValueError(f"--variant {text!r}: write NAME=JSON, NAME of letters, digits, '_', '.' and '-'")
+    try:
+        overrides = json.loads(payload)
+    except json.JSONDecodeError as error:
+        raise ValueError(f"--variant {name!r}: bad JSON ({error}): {payload!r}") from error
+    if not isinstance(overrides, dict):
+        raise ValueError(f"--variant {name!r}: the JSON must be an object of constructor arguments, got {payload!r}")
+    if not isinstance(overrides.get("dynamics_kwargs", {}), dict):
+        raise ValueError(f"--variant {name!r}: dynamics_kwargs must be an object, got {overrides['dynamics_kwargs']!r}")
+    return name, overrides
 
 
 @dataclass(frozen=True)
@@ -182,7 +227,7 @@ class RunSpec:
     """Everything one run needs; a plain, picklable record so that it travels to pool and Ray workers.
 
     :param env_id: env id
-    :param method: a name from :data:`METHODS`
+    :param method: a name from :data:`METHODS`, or a VSMBRL one with ``+VARIANT`` (its own run folder)
     :param seed: seed of the agent, the training env and (offset) the evaluation env
     :param n_timesteps: training budget
     :param eval_freq: evaluation period in env steps
@@ -239,14 +284,49 @@ def _check_yaml_keys(cls: type, kwargs: dict[str, Any], env_id: str) -> None:
         raise ValueError(f"{env_id}: {cls.__name__} does not take {unknown}; the benchmark runs constructor arguments only")
 
 
-def make_spec(preset: Preset, budget: EnvBudget, method: str, seed: int, n_timesteps: int | None = None) -> RunSpec:
-    """Resolve one run's settings: the YAML entry, the method, then the preset's overrides.
+def _apply_variant(params: dict[str, Any], method: str, variant: Mapping[str, Any]) -> None:
+    """Update ``params`` (a VSMBRL method's constructor arguments) with a variant's, ``dynamics_kwargs`` key by key."""
+    from sb3_vsmbrl import VSMBRL
+    from sb3_vsmbrl.vsmbrl.vsmbrl import unknown_arguments
+
+    name, dynamics = split_variant(method)[1], parse_method(method)[2]
+    overrides = copy.deepcopy(dict(variant))
+    unknown, allowed = unknown_arguments(VSMBRL, overrides, fixed=_VARIANT_FIXED)
+    if unknown:
+        raise ValueError(f"--variant {name!r}: {unknown} are not settings a variant can change; VSMBRL takes {allowed}")
+    dynamics_kwargs = overrides.pop("dynamics_kwargs", None) or {}
+    if dynamics_kwargs:
+        from sb3_vsmbrl.dynamics.ensemble import EnsembleDynamics
+        from sb3_vsmbrl.dynamics.simulator import SimulatorModel
+
+        model = EnsembleDynamics if dynamics == "ensemble" else SimulatorModel
+        unknown, allowed = unknown_arguments(model, dynamics_kwargs, fixed=())
+        if unknown:
+            raise ValueError(
+                f"--variant {name!r}: dynamics_kwargs {unknown} are not settings of {model.__name__} (the {dynamics} "
+                f"model of {method}), which takes {allowed}; keep the variant to the other model with --dynamics"
+            )
+        params["dynamics_kwargs"] = {**params.get("dynamics_kwargs", {}), **dynamics_kwargs}
+    params.update(overrides)
+
+
+def make_spec(
+    preset: Preset,
+    budget: EnvBudget,
+    method: str,
+    seed: int,
+    n_timesteps: int | None = None,
+    variants: Mapping[str, Mapping[str, Any]] | None = None,
+) -> RunSpec:
+    """Resolve one run's settings: the YAML entry, the method, the preset's overrides, then the variant's.
 
     :param preset: the preset
     :param budget: the env and its budget
-    :param method: a name from :data:`METHODS`
+    :param method: a name from :data:`METHODS`, or a VSMBRL one with ``+VARIANT``
     :param seed: the seed
     :param n_timesteps: replaces the preset's and the YAML's budget when given (``--n-timesteps``)
+    :param variants: constructor arguments by variant name (:func:`parse_variant`), for methods with ``+VARIANT``
+    :raises ValueError: for an unknown method or variant, or a variant's unknown constructor argument
     """
     from stable_baselines3 import SAC
 
@@ -265,6 +345,11 @@ def make_spec(preset: Preset, budget: EnvBudget, method: str, seed: int, n_times
             params.pop("dynamics_kwargs", None)
         elif preset.ensemble_overrides:
             params["dynamics_kwargs"] = {**params.get("dynamics_kwargs", {}), **preset.ensemble_overrides}
+        variant = split_variant(method)[1]
+        if variant is not None:
+            if variant not in (variants or {}):
+                raise ValueError(f"method {method!r}: no variant {variant!r}; define it with --variant {variant}=JSON")
+            _apply_variant(params, method, (variants or {})[variant])
     _check_yaml_keys(VSMBRL if algo == "vsmbrl" else SAC, params, budget.env_id)
     total = n_timesteps or budget.n_timesteps or yaml_budget
     if total is None:
@@ -291,6 +376,7 @@ def plan_runs(
     methods: Sequence[str] | None = None,
     seeds: Sequence[int] | None = None,
     n_timesteps: int | None = None,
+    variants: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> list[RunSpec]:
     """The runs of a sweep, in the order they are submitted: env by env in the order given (the presets list the
     cheapest first, so early results come early), then seed by seed, every method of a seed together.
@@ -298,9 +384,10 @@ def plan_runs(
     :param preset: the preset
     :param envs: a subset of the preset's env ids (default: all); an id outside the preset runs with the preset's
         first eval period
-    :param methods: a subset of :data:`METHODS` (default: all)
+    :param methods: a subset of :data:`METHODS` and of their variants (default: every plain method)
     :param seeds: replaces the preset's seeds
     :param n_timesteps: replaces every env's budget
+    :param variants: the variants that methods named ``METHOD+VARIANT`` use (:func:`make_spec`)
     """
     budgets = {b.env_id: b for b in preset.envs}
     fallback_freq = preset.envs[0].eval_freq
@@ -308,7 +395,7 @@ def plan_runs(
     for method in methods or ():
         parse_method(method)
     return [
-        make_spec(preset, budget, method, seed, n_timesteps)
+        make_spec(preset, budget, method, seed, n_timesteps, variants)
         for budget in chosen
         for seed in (seeds if seeds is not None else preset.seeds)
         for method in (methods or METHODS)
@@ -593,12 +680,22 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--preset", choices=sorted(PRESETS), default="cpu", help="the sweep (default: cpu)")
     parser.add_argument("--envs", help="comma-separated subset of env ids (default: the preset's)")
-    parser.add_argument("--methods", help=f"comma-separated subset of {','.join(METHODS)} (default: all)")
+    parser.add_argument(
+        "--methods", help=f"comma-separated subset of {','.join(METHODS)} and of their +VARIANT names (default: all)"
+    )
     parser.add_argument("--dynamics", help="keep only these on-board models (comma-separated); SAC always stays")
     parser.add_argument("--scorings", help="keep only these scorings (comma-separated); SAC always stays")
     parser.add_argument("--no-sac", action="store_true", help="leave out the SAC baseline")
     parser.add_argument("--seeds", help="comma-separated seeds (default: the preset's)")
     parser.add_argument("--n-timesteps", type=int, help="budget of every env, replacing the preset's")
+    parser.add_argument(
+        "--variant",
+        action="append",
+        default=[],
+        metavar="NAME=JSON",
+        help="add METHOD+NAME beside every selected VSMBRL method, its constructor arguments updated by the JSON object "
+        "(dynamics_kwargs merged key by key), e.g. 'd1off={\"imagined_updates_per_step\": 0}'; repeatable",
+    )
     parser.add_argument("--out", help="output folder (default: bench_out/PRESET)")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="concurrent runs (default: CPU count)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run (default: 1)")
@@ -610,14 +707,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def select_methods(args: argparse.Namespace) -> list[str]:
-    """The methods that ``--methods``, ``--dynamics``, ``--scorings`` and ``--no-sac`` leave."""
+def select_methods(args: argparse.Namespace, variants: Iterable[str] = ()) -> list[str]:
+    """The methods that ``--methods``, ``--dynamics``, ``--scorings`` and ``--no-sac`` leave, each plain VSMBRL
+    method followed by its ``+VARIANT`` for every name of ``variants``; a variant named in ``--methods`` stays alone."""
     methods = _split(args.methods) or list(METHODS)
     dynamics, scorings = _split(args.dynamics), _split(args.scorings)
     for value, allowed, flag in ((dynamics, DYNAMICS, "--dynamics"), (scorings, SCORINGS, "--scorings")):
         if value and not set(value) <= set(allowed):
             raise SystemExit(f"{flag}: unknown {sorted(set(value) - set(allowed))}, use {list(allowed)}")
-    kept = []
+    kept: list[str] = []
     for method in methods:
         algo, scoring, dyn = parse_method(method)
         if algo == "sac":
@@ -625,7 +723,9 @@ def select_methods(args: argparse.Namespace) -> list[str]:
                 kept.append(method)
         elif (not dynamics or dyn in dynamics) and (not scorings or scoring in scorings):
             kept.append(method)
-    return kept
+            if split_variant(method)[1] is None:
+                kept += [f"{method}{VARIANT_SEP}{name}" for name in variants]
+    return list(dict.fromkeys(kept))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -638,13 +738,20 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out or Path("bench_out") / preset.name)
     seeds = [int(s) for s in _split(args.seeds) or []] or None
     try:
-        specs = plan_runs(preset, _split(args.envs), select_methods(args), seeds, args.n_timesteps)
+        variants: dict[str, dict[str, Any]] = {}
+        for text in args.variant:
+            name, overrides = parse_variant(text)
+            if name in variants:
+                raise ValueError(f"--variant {name!r} is given twice")
+            variants[name] = overrides
+        methods = select_methods(args, variants)
+        specs = plan_runs(preset, _split(args.envs), methods, seeds, args.n_timesteps, variants)
     except (KeyError, ValueError) as error:
         raise SystemExit(f"learn: {error}") from error
     if args.list:
         for spec in specs:
             state = "done" if is_done(out / spec.relpath, spec) else "todo"
-            print(f"{state}  {spec.env_id:34s} {spec.method:22s} seed {spec.seed}  {spec.n_timesteps} steps")
+            print(f"{state}  {spec.env_id:34s} {spec.method:28s} seed {spec.seed}  {spec.n_timesteps} steps")
         return 0
     status: dict[str, list[RunSpec]] = {"failed": []}
     if not args.aggregate_only:

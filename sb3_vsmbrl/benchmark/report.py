@@ -25,14 +25,15 @@ from __future__ import annotations
 import csv
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import yaml
 
-from sb3_vsmbrl.benchmark.learn import DYNAMICS, SCORINGS, RunSpec, is_done, parse_method
+from sb3_vsmbrl.benchmark.learn import DYNAMICS, SCORINGS, VARIANT_SEP, RunSpec, is_done, parse_method, split_variant
 
 #: Column order of the table: the baseline, then the scorings from the paper's baselines to its proposal.
 TABLE_SCORINGS = ("reward_sum", "reward_value", "value_sum")
@@ -186,10 +187,19 @@ def _ordering(row: dict[str, Summary], attribute: str) -> str:
     return " > ".join(name for _, name in sorted(present, reverse=True)) if len(present) > 1 else "-"
 
 
+def _variants(methods: Iterable[str], dynamics: str) -> list[str | None]:
+    """None (the plain methods), then every variant name among ``methods`` of this on-board model, first seen first."""
+    names = [split_variant(m)[1] for m in methods if m != "sac" and parse_method(m)[2] == dynamics]
+    return [None, *dict.fromkeys(n for n in names if n is not None)]
+
+
 def markdown_table(
     summaries: Sequence[Summary], attribute: str, paper: dict[str, dict[str, dict[str, float]]] | None
 ) -> list[str]:
     """One markdown table per on-board model: env rows, method columns, "paper" beside each when ``paper`` is given.
+
+    A variant of the methods (``value_sum-ensemble+d1off``) has a row of its own under its env's, ``ENV +d1off``;
+    SAC has no variants and the paper none of our variants, so those cells read "-".
 
     :param summaries: the aggregates
     :param attribute: "final", "auc" or "policy" (the final return of the actor alone)
@@ -200,8 +210,7 @@ def markdown_table(
     for s in summaries:
         by_env.setdefault(s.env_id, {})[s.method] = s
     for dynamics in DYNAMICS:
-        methods = [f"{s}-{dynamics}" for s in TABLE_SCORINGS]
-        if not any(m in row for row in by_env.values() for m in methods):
+        if not any(m != "sac" and parse_method(m)[2] == dynamics for row in by_env.values() for m in row):
             continue
         header = ["Env", "Steps (ours)", "Seeds", "SAC"]
         if paper is not None:
@@ -214,22 +223,28 @@ def markdown_table(
         lines += [f"On-board model: **{dynamics}**", "", "| " + " | ".join(header) + " |"]
         lines.append("|" + "|".join(["---"] * len(header)) + "|")
         for env_id, row in by_env.items():
-            cells = [s for s in row.values() if s.method == "sac" or s.method in methods]
-            if not cells:
-                continue
-            seeds = sorted({s.n_seeds for s in cells})
-            values = [env_id, _steps(max(s.steps for s in cells)), "/".join(map(str, seeds))]
-            for method, scoring in (("sac", "sac"), *((f"{s}-{dynamics}", s) for s in TABLE_SCORINGS)):
-                summary = row.get(method)
-                if summary is None:
-                    values.append("not run")
-                else:
-                    values.append(_fmt(getattr(summary, f"{attribute}_mean"), getattr(summary, f"{attribute}_std")))
-                if paper is not None:
-                    values.append(_paper_cell(paper, env_id, method, scoring))
-            by_scoring = {parse_method(m)[1] or "": s for m, s in row.items() if m in methods}
-            values.append(_ordering(by_scoring, f"{attribute}_mean"))
-            lines.append("| " + " | ".join(values) + " |")
+            for variant in _variants(row, dynamics):
+                suffix = "" if variant is None else VARIANT_SEP + variant
+                methods = [f"{s}-{dynamics}{suffix}" for s in TABLE_SCORINGS]
+                cells = [s for s in row.values() if (s.method == "sac" and variant is None) or s.method in methods]
+                if not cells:
+                    continue
+                seeds = sorted({s.n_seeds for s in cells})
+                label = env_id if variant is None else f"{env_id} {VARIANT_SEP}{variant}"
+                values = [label, _steps(max(s.steps for s in cells)), "/".join(map(str, seeds))]
+                for method, scoring in (("sac", "sac"), *((f"{s}-{dynamics}{suffix}", s) for s in TABLE_SCORINGS)):
+                    summary = row.get(method)
+                    if variant is not None and method == "sac":
+                        values.append("-")
+                    elif summary is None:
+                        values.append("not run")
+                    else:
+                        values.append(_fmt(getattr(summary, f"{attribute}_mean"), getattr(summary, f"{attribute}_std")))
+                    if paper is not None:
+                        values.append(_paper_cell(paper, env_id, method, scoring) if variant is None else "-")
+                by_scoring = {parse_method(m)[1] or "": s for m, s in row.items() if m in methods}
+                values.append(_ordering(by_scoring, f"{attribute}_mean"))
+                lines.append("| " + " | ".join(values) + " |")
         lines.append("")
     return lines
 
@@ -245,20 +260,26 @@ def plot_curves(curves: Sequence[Curve], env_id: str, path: Path) -> Path:
     panels = [d for d in DYNAMICS if any(parse_method(c.spec.method)[2] == d for c in mine)] or ["sac only"]
     fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 3.6), squeeze=False, sharey=True)
     colors = {"sac": "black", "reward_sum": "tab:orange", "reward_value": "tab:green", "value_sum": "tab:blue"}
+    # A variant keeps its scoring's colour, with a line style of its own.
+    styles: list[Any] = [":", "-.", (0, (5, 1)), (0, (3, 1, 1, 1, 1, 1)), (0, (1, 3))]
     for ax, dynamics in zip(axes[0], panels, strict=True):
-        for key in ("sac", *TABLE_SCORINGS):
-            method = key if key == "sac" else f"{key}-{dynamics}"
-            group = [c for c in mine if c.spec.method == method]
-            if not group:
-                continue
-            # Seeds share their evaluation steps; a shorter curve (another budget) is cut to the common part.
-            length = min(len(c.timesteps) for c in group)
-            steps = group[0].timesteps[:length]
-            returns = np.stack([c.returns[:length] for c in group])  # (seeds, T)
-            mean, std = returns.mean(axis=0), returns.std(axis=0, ddof=1) if len(group) > 1 else np.zeros(length)
-            label = f"SAC (n={len(group)})" if key == "sac" else f"{key} (n={len(group)})"
-            ax.plot(steps, mean, color=colors[key], linestyle="--" if key == "sac" else "-", label=label)
-            ax.fill_between(steps, mean - std, mean + std, color=colors[key], alpha=0.15, linewidth=0)
+        variants = _variants((c.spec.method for c in mine), dynamics) if dynamics != "sac only" else [None]
+        for number, variant in enumerate(variants):
+            suffix = "" if variant is None else VARIANT_SEP + variant
+            for key in ("sac", *TABLE_SCORINGS) if variant is None else TABLE_SCORINGS:
+                method = key if key == "sac" else f"{key}-{dynamics}{suffix}"
+                group = [c for c in mine if c.spec.method == method]
+                if not group:
+                    continue
+                # Seeds share their evaluation steps; a shorter curve (another budget) is cut to the common part.
+                length = min(len(c.timesteps) for c in group)
+                steps = group[0].timesteps[:length]
+                returns = np.stack([c.returns[:length] for c in group])  # (seeds, T)
+                mean, std = returns.mean(axis=0), returns.std(axis=0, ddof=1) if len(group) > 1 else np.zeros(length)
+                label = f"SAC (n={len(group)})" if key == "sac" else f"{key}{suffix} (n={len(group)})"
+                style = "--" if key == "sac" else "-" if variant is None else styles[(number - 1) % len(styles)]
+                ax.plot(steps, mean, color=colors[key], linestyle=style, label=label)
+                ax.fill_between(steps, mean - std, mean + std, color=colors[key], alpha=0.15, linewidth=0)
         ax.set_title(f"{env_id}, {dynamics}" if dynamics != "sac only" else env_id, fontsize=10)
         ax.set_xlabel("env steps")
         ax.grid(alpha=0.3)
