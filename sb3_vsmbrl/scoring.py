@@ -59,13 +59,16 @@ def get_scorer(scoring: str | Scorer) -> Scorer:
         raise ValueError(
             "scoring callable must have the signature (rewards, q_values, alive, gamma) -> scores; " f"binding failed: {error}"
         ) from error
-    # One call on a known shape catches callables that bind but reduce the wrong axis.
-    probe = th.zeros(2, 3, 5)
-    try:
-        out = scoring(probe, probe, th.ones_like(probe), 0.9)
-    except Exception as error:
-        raise ValueError(f"scoring callable failed on tensors of shape (2, 3, 5): {error!r}") from error
-    if not isinstance(out, th.Tensor) or tuple(out.shape) != (2, 3):
-        shape = tuple(out.shape) if isinstance(out, th.Tensor) else type(out).__name__
-        raise ValueError(f"scoring callable must map (..., H+1) tensors to (...) scores: (2, 3, 5) gave {shape}, not (2, 3)")
+    # Calls on known shapes catch callables that bind but reduce the wrong axis, or only work for one horizon.
+    for shape in ((2, 3, 5), (1, 4, 1), (3, 2, 9)):
+        probe = th.zeros(shape)
+        try:
+            out = scoring(probe, probe, th.ones_like(probe), 0.9)
+        except Exception as error:
+            raise ValueError(f"scoring callable failed on tensors of shape {shape}: {error!r}") from error
+        if not isinstance(out, th.Tensor) or tuple(out.shape) != shape[:-1]:
+            got = tuple(out.shape) if isinstance(out, th.Tensor) else type(out).__name__
+            raise ValueError(
+                f"scoring callable must map (..., H+1) tensors to (...) scores: {shape} gave {got}, not {shape[:-1]}"
+            )
     return scoring

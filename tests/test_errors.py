@@ -76,3 +76,61 @@ def test_dynamics_kwargs_of_the_wrong_model_are_named():
         VSMBRL("MlpPolicy", "InvertedPendulum-v5", dynamics="simulator", dynamics_kwargs=dict(n_members=7))
     with pytest.raises(ValueError, match=r"dynamics_kwargs: \['hidden'\].*hidden_size"):
         VSMBRL("MlpPolicy", "InvertedPendulum-v5", dynamics_kwargs=dict(hidden=64))
+
+
+@pytest.mark.parametrize(
+    "kwargs, name",
+    [
+        (dict(gamma="0.9"), "gamma"),
+        (dict(imagined_buffer_size=1.5), "imagined_buffer_size"),
+        (dict(imagined_buffer_size=100, imagined_batch_size=256), "imagined_batch_size"),
+        (dict(imagined_buffer_size=100, batch_size=256), "imagined_batch_size"),
+        (dict(imagined_warmup=-1), "imagined_warmup"),
+        (dict(common_noise="yes"), "common_noise"),
+        (dict(dynamics_kwargs=dict(hidden_size=0)), "hidden_size"),
+        (dict(dynamics_kwargs=dict(learning_rate=-1e-3)), "learning_rate"),
+        (dict(dynamics_kwargs=dict(max_train_samples=0)), "max_train_samples"),
+        (dict(dynamics_kwargs=dict(max_holdout=0)), "max_holdout"),
+    ],
+)
+def test_weak_inputs_get_clear_errors(kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        VSMBRL("MlpPolicy", "Pendulum-v1", **kwargs)
+
+
+def test_a_scoring_whose_output_depends_on_the_horizon_is_refused():
+    with pytest.raises(ValueError, match="scoring"):
+        VSMBRL("MlpPolicy", "Pendulum-v1", scoring=lambda r, q, alive, gamma: q[..., :3].sum(-1) if q.shape[-1] > 4 else q)
+
+
+@pytest.mark.parametrize(
+    "overrides, name",
+    [
+        (dict(n_trajectories=0), "n_trajectories"),
+        (dict(horizon=-1), "horizon"),
+        (dict(gamma=1.5), "gamma"),
+        (dict(imagined_batch_size=10**7), "imagined_batch_size"),
+    ],
+)
+def test_load_checks_what_the_constructor_checks(tiny, tmp_path, overrides, name):
+    VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, **tiny).save(tmp_path / "m")
+    with pytest.raises(ValueError, match=name):
+        VSMBRL.load(tmp_path / "m", **overrides)
+
+
+def test_loading_a_sac_zip_says_so(tmp_path):
+    from stable_baselines3 import SAC
+
+    SAC("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(net_arch=[8])).save(tmp_path / "sac")
+    with pytest.raises(ValueError, match="not a VSMBRL model"):
+        VSMBRL.load(tmp_path / "sac")
+
+
+def test_load_keeps_the_planner_schedule(tiny, tmp_path):
+    """A run saved and resumed refits and draws exactly when an uninterrupted one does."""
+    straight = VSMBRL("MlpPolicy", "Pendulum-v1", seed=3, **tiny).learn(150)
+    straight.save(tmp_path / "m")
+    resumed = VSMBRL.load(tmp_path / "m", env=straight.get_env())
+    assert resumed._last_model_fit == straight._last_model_fit == 96
+    assert resumed.plan_stats == straight.plan_stats and resumed._first_model_fit == straight._first_model_fit
+    assert th.equal(resumed._train_generator.get_state(), straight._train_generator.get_state())
