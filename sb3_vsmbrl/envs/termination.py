@@ -97,3 +97,34 @@ def get_termination_fn(env_id: str | None) -> TerminationFn:
         "Pass termination_fn=fn(obs, actions, next_obs) -> bool tensor to VSMBRL if the env has terminal states."
     )
     return never_terminates
+
+
+def nondefault_kwargs(env_id: str | None, kwargs: dict[str, object]) -> dict[str, object]:
+    """The constructor arguments in ``kwargs`` (an env's ``spec.kwargs``) that change what ``env_id``'s built-in
+    termination function assumes (healthy ranges, whether unhealthy states end the episode, the observation
+    layout, the model file) from their defaults. Empty for ids without a built-in function."""
+    if env_id is None:
+        return {}
+    base = env_id[len("Sparse") :] if env_id.startswith("Sparse") and env_id not in TERMINATION_FNS else env_id
+    if base not in TERMINATION_FNS or TERMINATION_FNS[base] is never_terminates:
+        return {}
+    import inspect
+
+    import gymnasium as gym
+
+    try:
+        entry = gym.spec(base).entry_point
+        cls = gym.envs.registration.load_env_creator(entry) if isinstance(entry, str) else entry
+        defaults = {k: p.default for k, p in inspect.signature(cls).parameters.items()}
+        registered = dict(gym.spec(base).kwargs)
+    except Exception:  # an id that cannot be inspected: nothing to compare
+        return {}
+    relevant = {"terminate_when_unhealthy", "exclude_current_positions_from_observation", "xml_file"}
+    out = {}
+    for key, value in kwargs.items():
+        if key not in relevant and not (key.startswith("healthy_") and key.endswith("_range")):
+            continue
+        default = registered.get(key, defaults.get(key, inspect.Parameter.empty))
+        if default is inspect.Parameter.empty or value != default:
+            out[key] = value
+    return out

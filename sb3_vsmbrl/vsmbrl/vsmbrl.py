@@ -22,7 +22,7 @@ from torch.nn import functional as F
 from sb3_vsmbrl.buffers import ImaginedReplayBuffer
 from sb3_vsmbrl.dynamics.base import OnboardModel
 from sb3_vsmbrl.envs.sparse import SparseReward
-from sb3_vsmbrl.envs.termination import TerminationFn, get_termination_fn
+from sb3_vsmbrl.envs.termination import TerminationFn, get_termination_fn, nondefault_kwargs
 from sb3_vsmbrl.optim import fused_adam_supported
 from sb3_vsmbrl.planning import Plan, PolicyFn, ValueFn, shoot
 from sb3_vsmbrl.scoring import SCORERS, Scorer, get_scorer
@@ -41,6 +41,15 @@ def _env_id_of(env: Any) -> str | None:
     except Exception:  # a VecEnv whose envs cannot report a spec
         return None
     return getattr(spec, "id", None)
+
+
+def _spec_kwargs_of(env: Any) -> dict[str, Any]:
+    """The constructor arguments a gym env or a VecEnv's first env was made with (empty when unknown)."""
+    try:
+        spec = env.get_attr("spec", 0)[0] if isinstance(env, VecEnv) else getattr(env, "spec", None)
+    except Exception:
+        return {}
+    return dict(getattr(spec, "kwargs", None) or {})
 
 
 def _sparse_mode_of(env: Any) -> str | None:
@@ -373,7 +382,17 @@ class VSMBRL(SAC):
 
         obs_dim, action_dim = _flat_dim(self.observation_space), _flat_dim(self.action_space)
         _check_kwargs(EnsembleDynamics, self.dynamics_kwargs, fixed=("obs_dim", "action_dim", "termination_fn", "device"))
-        termination = self.termination_fn if self.termination_fn is not None else get_termination_fn(self.env_id)
+        termination = self.termination_fn
+        if termination is None:
+            termination = get_termination_fn(self.env_id)
+            changed = nondefault_kwargs(self.env_id, _spec_kwargs_of(self.env))
+            if changed:
+                warnings.warn(
+                    f"env: built with {changed}, but the built-in termination function of {self.env_id!r} assumes the "
+                    "defaults of these arguments: imagined rollouts may end at the wrong states. Pass termination_fn= "
+                    "for this env",
+                    stacklevel=3,
+                )
         return EnsembleDynamics(obs_dim, action_dim, termination, self.device, **self.dynamics_kwargs)
 
     def _make_simulator(self) -> OnboardModel:
@@ -381,7 +400,8 @@ class VSMBRL(SAC):
 
         A sparse id's model follows ``SparseReward(mode="last")`` unless told otherwise; when the env is wrapped in
         ``SparseReward``, its mode is read from the env, so an env built with ``mode="dense"`` is planned on the
-        dense reward without ``dynamics_kwargs``. A ``sparse_mode`` that contradicts the env is an error.
+        dense reward without ``dynamics_kwargs``. A ``sparse_mode`` that contradicts the env is an error, and so is
+        an env the model does not copy (``SimulatorModel.check_env``: wrappers, constructor arguments).
         """
         from sb3_vsmbrl.dynamics.simulator import SimulatorModel
 
@@ -409,6 +429,13 @@ class VSMBRL(SAC):
                 f"env: wrapped in SparseReward(mode={env_mode!r}), but env_id={self.env_id!r} is a dense id, so the "
                 "simulator would plan on dense rewards: pass the sparse id as env_id (e.g. 'SparseHopper-v5')"
             )
+        if self.env is not None and env_mode is None and model.decoder.sparse:
+            raise ValueError(
+                f"env: env_id={self.env_id!r} is a sparse id, but the env is not wrapped in SparseReward, so the "
+                "simulator would plan on sparse rewards for an env that pays dense ones"
+            )
+        if self.env is not None:
+            model.check_env(self.env)
         return model
 
     # ------------------------------------------------------------------ acting
@@ -593,10 +620,29 @@ class VSMBRL(SAC):
     ) -> tuple[np.ndarray, np.ndarray]:
         # Only the action that drives a training rollout marks the plan for D1; evaluation calls do not.
         self._collecting = True
+        self._offer_env_states(learning_starts)
         try:
             return super()._sample_action(learning_starts, action_noise, n_envs)
         finally:
             self._collecting = False
+
+    def _offer_env_states(self, learning_starts: int) -> None:
+        """Hook of the exact simulator: hand it the training envs' own MuJoCo states before SAC's ``_sample_action``
+        plans for ``self._last_obs``, so a training rollout starts from the true state rather than one decoded from
+        the observation. The two match: after an episode end ``_last_obs`` is the reset observation and the VecEnv
+        has already reset the env's ``MjData``."""
+        offer = getattr(self.dynamics_model, "plan_next_from_env", None)
+        if offer is not None and self.env is not None and self._last_obs is not None and self.num_timesteps >= learning_starts:
+            offer(self.env, self._last_obs)
+
+    def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
+        """SB3's ``set_env``, once the on-board model has accepted the env (the exact simulator refuses envs it does
+        not copy, VecNormalize included)."""
+        env = self._wrap_env(env, self.verbose)
+        check = getattr(self.dynamics_model, "check_env", None)
+        if check is not None:
+            check(env)
+        super().set_env(env, force_reset)
 
     def _on_step(self) -> None:
         super()._on_step()

@@ -1,0 +1,84 @@
+"""Regression tests of the learned on-board model's bugs: VecNormalize, optimize_memory_usage, env kwargs."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import VecNormalize
+
+from sb3_vsmbrl import VSMBRL
+from sb3_vsmbrl.envs.termination import inverted_pendulum_v5
+
+
+def test_termination_reads_raw_observations_under_vecnormalize(tiny):
+    seen = []
+
+    def recording(obs, actions, next_obs):
+        seen.append(next_obs.clone())
+        return inverted_pendulum_v5(obs, actions, next_obs)
+
+    env = VecNormalize(make_vec_env("InvertedPendulum-v5", n_envs=1, seed=0), norm_reward=False)
+    model = VSMBRL("MlpPolicy", env, seed=0, termination_fn=recording, **tiny).learn(200)
+    model.predict(env.normalize_obs(np.zeros((1, 4), dtype=np.float32)))  # every plan hands over the current stats
+    assert model.dynamics_model.obs_normalization is not None
+    mean, std = model.dynamics_model.obs_normalization
+    np.testing.assert_allclose(mean.numpy(), env.obs_rms.mean, rtol=1e-5)
+    np.testing.assert_allclose(std.numpy(), np.sqrt(env.obs_rms.var + env.epsilon), rtol=1e-5)
+    # The planner's next states, seen by the termination function, are in raw units: the pole angle of a live
+    # InvertedPendulum is within 0.2 rad, where normalised values spread over several units.
+    raw = th.cat(seen[-50:])
+    assert raw[:, 1].abs().median() < 0.2
+    # And the rate of imagined terminations stays near the real one, not the ~90% of normalised inputs.
+    rate = float(inverted_pendulum_v5(raw, None, raw).float().mean())
+    assert rate < 0.5
+
+
+def test_optimize_memory_usage_gives_the_model_true_pairs(tiny):
+    """With optimize_memory_usage, observations[t + 1] is the next episode's reset at every episode end: the model
+    must train only on true (s, s') pairs, which are exactly those of a buffer that stores next observations."""
+    captured = {}
+
+    def run(optimize):
+        env = make_vec_env("Pendulum-v1", n_envs=1, seed=0, env_kwargs=dict(max_episode_steps=25))
+        model = VSMBRL(
+            "MlpPolicy",
+            env,
+            seed=0,
+            optimize_memory_usage=optimize,
+            replay_buffer_kwargs=dict(handle_timeout_termination=False),
+            **{**tiny, "dynamics_kwargs": {**tiny["dynamics_kwargs"], "max_train_samples": None}},
+        )
+        fit = model.dynamics_model.fit_arrays
+
+        def spy(obs, actions, next_obs, rewards):
+            captured[optimize] = np.concatenate([obs, actions, next_obs], axis=1)
+            return fit(obs, actions, next_obs, rewards)
+
+        model.dynamics_model.fit_arrays = spy
+        model.learn(110)
+
+    run(False)
+    run(True)
+    true_pairs = {tuple(np.round(row, 5)) for row in captured[False]}
+    pairs = [tuple(np.round(row, 5)) for row in captured[True]]
+    assert len(pairs) > 50 and all(p in true_pairs for p in pairs)
+    assert len(pairs) < len(true_pairs)  # the episode ends were left out
+
+
+def test_env_kwargs_the_termination_does_not_model_warn():
+    with pytest.warns(UserWarning, match="healthy_z_range"):
+        VSMBRL("MlpPolicy", gym.make("Hopper-v5", healthy_z_range=(0.5, 2.0)), policy_kwargs=dict(net_arch=[8]))
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        VSMBRL("MlpPolicy", gym.make("Hopper-v5", healthy_reward=3.0), policy_kwargs=dict(net_arch=[8]))
+
+
+def test_deterministic_actions_do_not_depend_on_batch_mates(tiny):
+    model = VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, **tiny).learn(200)
+    obs = np.array([[0.1, 0.9, -0.4], [1.0, 0.0, 2.0], [-0.6, 0.8, 1.0]], dtype=np.float32)
+    batch = model.predict(obs, deterministic=True)[0]
+    for i in range(3):
+        np.testing.assert_allclose(model.predict(obs[i], deterministic=True)[0], batch[i], atol=1e-6)
