@@ -95,7 +95,9 @@ def shoot(
 
     :param obs: (B, S) real observations, on the device of the networks, in the env's dtype: the model's ``reset``
         sees them as they are (the simulator decodes float64 states exactly), the networks get float32.
-    :param include_mean: candidate 0 follows the policy's mean action at every step (deterministic predict).
+    :param include_mean: candidate 0 takes the policy's mean first action (deterministic predict); with
+        ``common_noise`` every candidate then follows the mean policy from step 1 on (no noise left to share),
+        without it candidate 0 follows the mean at every step and the others sample.
     :param action_dim: A
     :param common_noise: share the noise of steps 1..H and the model's draws among an env's candidates
     :param batch_invariant: draw the noise for one env and share it among all B envs, so a row's plan does not
@@ -120,7 +122,10 @@ def shoot(
         if noise.shape[0] != B * N:
             noise = noise.repeat_interleave(B * N // noise.shape[0], dim=0)  # (M, A)
         sampled, mean = policy_fn(s, noise)  # (M, A) each
-        a = th.where(mean_row, mean, sampled) if include_mean else sampled  # (M, A)
+        if include_mean and common_noise and t > 0:
+            a = mean  # the mean policy continues every candidate, so they differ by a_0 alone
+        else:
+            a = th.where(mean_row, mean, sampled) if include_mean else sampled  # (M, A)
         if policy_first is None:
             policy_first = a.reshape(B, N, -1)[:, 0]  # (B, A) the policy's own action at s_0
             policy_mean = mean.reshape(B, N, -1)[:, 0]  # (B, A)

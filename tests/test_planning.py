@@ -110,10 +110,16 @@ def test_nan_candidates_score_minus_inf_and_all_invalid_falls_back():
     assert th.isfinite(plan.actions).all()
 
 
-def test_include_mean_makes_candidate_zero_the_mean_policy():
-    plan = shoot(th.zeros(3, 1), LinearModel(), fixed_policy, critic, value_sum, 5, 2, 0.9, include_mean=True, action_dim=1)
+@pytest.mark.parametrize("common", [True, False])
+def test_include_mean_makes_candidate_zero_the_mean_policy(common):
+    args = (th.zeros(3, 1), LinearModel(), fixed_policy, critic, value_sum, 5, 2, 0.9)
+    plan = shoot(*args, include_mean=True, action_dim=1, common_noise=common)
     assert (plan.rollout.actions[:, :, 0] == 0.25).all()
-    assert (plan.rollout.actions[:, :, 1:] == CANDIDATES[1:].view(1, 1, 4, 1)).all()
+    assert (plan.rollout.actions[0, :, 1:] == CANDIDATES[1:].view(1, 4, 1)).all()  # the other first actions sampled
+    if common:  # then every candidate continues with the mean policy: they differ by a_0 alone
+        assert (plan.rollout.actions[1:] == 0.25).all()
+    else:
+        assert (plan.rollout.actions[1:, :, 1:] == CANDIDATES[1:].view(1, 1, 4, 1)).all()
     assert th.equal(plan.policy_mean, th.full((3, 1), 0.25))  # the mean at s_0, reported for diagnostics
 
 
