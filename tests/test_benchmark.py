@@ -4,7 +4,12 @@ against closed-form values. No test here times anything."""
 import csv
 import json
 import math
+import os
 import shutil
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -276,3 +281,88 @@ def test_variants_on_the_command_line_list_and_aggregate(tmp_path, capsys):
     assert f"| {env_id} +d1off | 100 | 1 | - | - | not run | - | not run | - | 60.0 | - | - |" in table
     png = report.plot_curves(curves, env_id, tmp_path / "c.png")
     assert png.stat().st_size > 10_000
+
+
+def _start_time(pid):
+    """When process ``pid`` started (psutil when installed, else /proc), or None when it is gone or a zombie."""
+    try:
+        import psutil
+    except ImportError:
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()  # state, ppid, ...
+        except OSError:
+            return None
+        return None if fields[0] in ("Z", "X") else float(fields[19])
+    try:
+        process = psutil.Process(pid)
+        return None if process.status() == psutil.STATUS_ZOMBIE else process.create_time()
+    except psutil.NoSuchProcess:
+        return None
+
+
+def _descendants(pid):
+    """``{pid: start time}`` of every live process below ``pid``; the start time tells a reused pid apart."""
+    parents = {}
+    for entry in Path("/proc").iterdir():
+        try:
+            parents[int(entry.name)] = int((entry / "stat").read_text().rpartition(")")[2].split()[1])
+        except (ValueError, OSError):
+            continue
+    found, frontier = {}, [pid]
+    while frontier:
+        parent = frontier.pop()
+        for child in [c for c, p in parents.items() if p == parent]:
+            frontier.append(child)
+            found[child] = _start_time(child)
+    return {pid: start for pid, start in found.items() if start is not None}
+
+
+def _alive(processes):
+    return [pid for pid, start in processes.items() if _start_time(pid) == start]
+
+
+@pytest.mark.timeout(120)
+def test_a_stop_signal_ends_the_workers_and_leaves_runs_finished_or_redoable(tmp_path, monkeypatch):
+    # The smoke sweep on two workers, stopped by SIGTERM once a run has finished while others are running: the
+    # parent must exit promptly, with no worker left behind, and every run be finished or redone by a restart.
+    out = tmp_path / "sweep"
+    command = [sys.executable, "-m", "sb3_vsmbrl.benchmark", "learn", "--preset", "smoke", "--workers", "2"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    # The log is a file, not a pipe: workers that outlived the parent would hold a pipe open.
+    log = open(tmp_path / "log.txt", "w")
+    parent = subprocess.Popen([*command, "--out", str(out), "--no-aggregate"], env=env, stdout=log, stderr=log)
+    children = {}
+    try:
+        deadline = time.monotonic() + 90
+        while not any(out.glob("runs/*/*/*/done.json")):
+            assert parent.poll() is None and time.monotonic() < deadline, "the sweep ended before a run finished"
+            time.sleep(0.1)
+        children = _descendants(parent.pid)
+        assert len(children) >= 2  # the two workers (and multiprocessing's resource tracker)
+        parent.send_signal(signal.SIGTERM)
+        start = time.monotonic()
+        assert parent.wait(timeout=30) == 128 + signal.SIGTERM and time.monotonic() - start < 15
+        assert "stopped by SIGTERM" in (tmp_path / "log.txt").read_text()
+        deadline = time.monotonic() + 10  # orphans get reaped by init: give it a moment
+        while _alive(children) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert _alive(children) == []
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+        for pid in _alive(children):
+            os.kill(pid, signal.SIGKILL)
+        log.close()
+
+    specs = plan_runs(SMOKE)
+    finished = [s for s in specs if learn.is_done(out / s.relpath, s)]
+    assert 1 <= len(finished) < len(specs)
+    for spec in specs:
+        if spec not in finished:
+            assert not (out / spec.relpath / "done.json").exists()  # redoable: no marker of any settings
+    # A restart runs exactly the unfinished runs.
+    ran = []
+    monkeypatch.setattr(learn, "run_job", lambda spec, run_dir, threads: ran.append(spec) or {})
+    monkeypatch.setattr(learn, "_finish", lambda *args: None)
+    run_sweep(specs, out, workers=1, report=lambda _: None)
+    assert ran == [s for s in specs if s not in finished]

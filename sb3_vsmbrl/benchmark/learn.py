@@ -25,11 +25,14 @@ import json
 import os
 import platform
 import re
+import signal
 import sys
+import threading
 import time
 import traceback
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
@@ -556,6 +559,61 @@ def run_job(spec: RunSpec, run_dir: str | None = None, threads: int = 1) -> dict
 
 # ---------------------------------------------------------------------------------------------------- sweeps
 Report = Callable[[str], None]
+#: The signals that stop a sweep: ``kill`` and Ctrl-C.
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+
+class Interrupted(BaseException):
+    """A stop signal reached the sweep. A BaseException, like KeyboardInterrupt, so that no ``except Exception``
+    around a job records it as that job's failure."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(f"stopped by {signal.Signals(signum).name}")
+        self.signum = signum
+
+
+def _raise_interrupted(signum: int, frame: object) -> None:
+    raise Interrupted(signum)
+
+
+def _catch_stop_signals(handler: Callable[[int, Any], None] = _raise_interrupted) -> None:
+    # Only the main thread may set handlers; a sweep driven from another thread keeps the default behaviour.
+    if threading.current_thread() is threading.main_thread():
+        for signum in STOP_SIGNALS:
+            signal.signal(signum, handler)
+
+
+@contextmanager
+def _stop_on_signals() -> Iterator[None]:
+    """SIGTERM and SIGINT raise :class:`Interrupted` in the sweep, whose clean-up then stops the workers."""
+    previous = {signum: signal.getsignal(signum) for signum in STOP_SIGNALS}
+    _catch_stop_signals()
+    try:
+        yield
+    finally:
+        if threading.current_thread() is threading.main_thread():
+            for signum, handler in previous.items():
+                if handler is not None:
+                    signal.signal(signum, handler)
+
+
+def _stop_pool(pool: ProcessPoolExecutor, grace_s: float = 5.0) -> None:
+    """Cancel the queued jobs and end the worker processes (what ``terminate_workers`` does in Python 3.14).
+
+    A job stopped half way has written part of its ``eval.csv`` and no ``done.json``, which only this process
+    writes, so the run counts as unfinished and is redone by the next sweep.
+    """
+    processes = list((getattr(pool, "_processes", None) or {}).values())  # shutdown() forgets them
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        if process.is_alive():
+            process.terminate()
+    deadline = time.monotonic() + grace_s
+    for process in processes:
+        process.join(max(deadline - time.monotonic(), 0.0))
+        if process.is_alive():
+            process.kill()
+            process.join(1.0)
 
 
 def _finish(out_dir: Path, spec: RunSpec, result: dict[str, Any], report: Report, index: str) -> None:
@@ -592,6 +650,8 @@ def run_sweep(
         to start a local instance with ``workers`` CPUs
     :param report: where progress lines go
     :return: ``{"skipped": [...], "finished": [...], "failed": [...]}``
+    :raises Interrupted: on SIGTERM or SIGINT, once the queued jobs are cancelled and the running ones ended; every
+        run is then finished (``done.json``, full ``eval.csv``) or has no ``done.json`` and is redone by a restart
     """
     out = Path(out_dir)
     todo = [s for s in specs if not is_done(out / s.relpath, s)]
@@ -600,6 +660,10 @@ def run_sweep(
     if not todo:
         return status
     total = len(todo)
+    for spec in todo:
+        # A marker left by other settings describes a log this run is about to overwrite: until this run finishes,
+        # its folder holds no done.json at all.
+        (out / spec.relpath / "done.json").unlink(missing_ok=True)
 
     def collect(spec: RunSpec, result: dict[str, Any] | None, error: str | None) -> None:
         index = f"[{len(status['finished']) + len(status['failed']) + 1}/{total}]"
@@ -610,30 +674,47 @@ def run_sweep(
             _fail(out, spec, error or "unknown error", report, index)
             status["failed"].append(spec)
 
-    if ray_address is not None:
-        _run_ray(todo, out, workers, threads, ray_address, collect)
-    elif workers <= 1:
-        for spec in todo:
-            try:
-                result = run_job(spec, str(out / spec.relpath), threads)
-            except Exception:
-                collect(spec, None, traceback.format_exc())
-            else:
-                collect(spec, result, None)
-    else:
-        # spawn, not fork: a forked copy of a process that already ran torch can deadlock in its thread pools.
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-            futures: dict[Future, RunSpec] = {pool.submit(run_job, s, str(out / s.relpath), threads): s for s in todo}
-            while futures:
-                finished, _ = wait(futures, return_when=FIRST_COMPLETED)
-                for future in finished:
-                    spec = futures.pop(future)
-                    error = future.exception()
-                    if error is None:
-                        collect(spec, future.result(), None)
-                    else:
-                        collect(spec, None, "".join(traceback.format_exception(error)))
+    with _stop_on_signals():
+        if ray_address is not None:
+            _run_ray(todo, out, workers, threads, ray_address, collect)
+        elif workers <= 1:
+            for spec in todo:
+                try:
+                    result = run_job(spec, str(out / spec.relpath), threads)
+                except Exception:
+                    collect(spec, None, traceback.format_exc())
+                else:
+                    collect(spec, result, None)
+        else:
+            _run_pool(todo, out, workers, threads, collect)
     return status
+
+
+def _run_pool(
+    todo: Sequence[RunSpec],
+    out: Path,
+    workers: int,
+    threads: int,
+    collect: Callable[[RunSpec, dict[str, Any] | None, str | None], None],
+) -> None:
+    """The jobs in a local process pool; on any way out but the normal one (a stop signal), the workers are ended."""
+    # spawn, not fork: a forked copy of a process that already ran torch can deadlock in its thread pools.
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"))
+    try:
+        futures: dict[Future, RunSpec] = {pool.submit(run_job, s, str(out / s.relpath), threads): s for s in todo}
+        while futures:
+            finished, _ = wait(futures, return_when=FIRST_COMPLETED)
+            for future in finished:
+                spec = futures.pop(future)
+                error = future.exception()
+                if error is None:
+                    collect(spec, future.result(), None)
+                else:
+                    collect(spec, None, "".join(traceback.format_exception(error)))
+    except BaseException:
+        _stop_pool(pool)
+        raise
+    pool.shutdown(wait=True)
 
 
 def _run_ray(
@@ -653,11 +734,19 @@ def _run_ray(
         ray.init(num_cpus=max(workers, threads), include_dashboard=False, log_to_driver=False)
     else:
         ray.init(address=address, log_to_driver=False)
+    # ray.init put its own SIGTERM handler (sys.exit) in place of the sweep's. And an exception raised by a handler
+    # while Ray's compiled wait runs comes out as a SystemError: this handler only records the signal, and the loop
+    # below, which waits in short slices, raises it.
+    stops: list[int] = []
+    _catch_stop_signals(lambda signum, frame: stops.append(signum))
+    pending: dict[Any, RunSpec] = {}
     try:
         remote = ray.remote(num_cpus=threads, max_retries=0)(run_job)
         pending = {remote.remote(s, str(out / s.relpath), threads): s for s in todo}
         while pending:
-            ready, _ = ray.wait(list(pending), num_returns=1)
+            ready, _ = ray.wait(list(pending), num_returns=1, timeout=0.5)
+            if stops:
+                raise Interrupted(stops[0])
             for ref in ready:
                 spec = pending.pop(ref)
                 try:
@@ -666,6 +755,14 @@ def _run_ray(
                     collect(spec, None, traceback.format_exc())
                 else:
                     collect(spec, result, None)
+    except BaseException:
+        # A stop signal: end the tasks still queued or running (on a cluster too), then leave.
+        for ref in pending:
+            try:
+                ray.cancel(ref, force=True)
+            except Exception:  # already finished or gone
+                pass
+        raise
     finally:
         ray.shutdown()
 
@@ -729,7 +826,7 @@ def select_methods(args: argparse.Namespace, variants: Iterable[str] = ()) -> li
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m sb3_vsmbrl.benchmark learn ...``; returns 1 when a run failed.
+    """``python -m sb3_vsmbrl.benchmark learn ...``; returns 1 when a run failed, 128 + N when signal N stopped it.
 
     :param argv: arguments without the program name; defaults to ``sys.argv[1:]``
     """
@@ -761,7 +858,15 @@ def main(argv: list[str] | None = None) -> int:
             json.dumps({"command": command, "preset": preset.name, "runs": len(specs)}, indent=2, sort_keys=True)
         )
         start = time.perf_counter()
-        status = run_sweep(specs, out, args.workers, args.threads, args.ray_address)
+        try:
+            status = run_sweep(specs, out, args.workers, args.threads, args.ray_address)
+        except Interrupted as stop:
+            print(
+                f"sweep: {stop} after {time.perf_counter() - start:.0f} s; the runs not finished have no done.json and "
+                "run again when the sweep is started again",
+                file=sys.stderr,
+            )
+            return 128 + stop.signum  # the shell's status for a process ended by that signal
         elapsed = time.perf_counter() - start
         print(f"sweep: {len(status['finished'])} finished, {len(status['failed'])} failed in {elapsed:.0f} s")
     if not args.no_aggregate:
