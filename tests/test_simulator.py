@@ -349,7 +349,9 @@ def test_vsmbrl_learns_and_reloads_with_the_simulator(tmp_path):
     assert isinstance(model.dynamics_model, SimulatorModel)
     model.learn(150)
     assert model.num_timesteps == 150 and model.imagined_buffer.size() > 0  # the planner ran and fed D1
-    assert model.dynamics_model.diagnostics()["decoded_obs"] > 0
+    # Training rollouts plan from the env's own state (100 planned steps, 2 candidates each), nothing is decoded.
+    diagnostics = model.dynamics_model.diagnostics()
+    assert diagnostics["env_states"] == 200 and diagnostics["decoded_obs"] == diagnostics["unmatched_env_states"] == 0
     obs = np.stack([gym.make("InvertedDoublePendulum-v5").reset(seed=s)[0] for s in range(3)])
     before = model.predict(obs, deterministic=True)[0]
     model.save(tmp_path / "model")
@@ -364,6 +366,7 @@ def test_vsmbrl_learns_and_reloads_with_the_simulator(tmp_path):
     calls = loaded.plan_stats["calls"]
     evaluate_policy(loaded, Monitor(gym.make("InvertedDoublePendulum-v5")), n_eval_episodes=1)
     assert loaded.plan_stats["calls"] > calls
+    assert loaded.dynamics_model.diagnostics()["decoded_obs"] > 0 and loaded.dynamics_model.diagnostics()["env_states"] == 0
 
 
 def test_vsmbrl_reads_the_sparse_mode_from_the_env():

@@ -1,23 +1,26 @@
 """The exact-simulator on-board model: plan on the env's own MuJoCo physics (``VSMBRL(dynamics="simulator")``).
 
 The paper's experiments did not learn a model: they copied the real simulator's state into a second env and
-stepped it. Here the copy works from the observation alone, so ``predict(obs)`` plans for evaluation envs,
-``evaluate_policy`` and ``rl_zoo3.enjoy`` too: ``reset`` decodes each observation into a MuJoCo state, ``step``
-advances every row through the env's own ``step`` (its physics, reward and termination code, not a copy of its
-formulas) on one ``MjData`` per row.
+stepped it. Here the copy does the same during ``learn``: VSMBRL hands the model the training envs' own ``MjData``
+(:meth:`SimulatorModel.plan_next_from_env`) right before each planning call. An observation that comes without an
+env (``predict(obs)`` on evaluation envs, ``evaluate_policy``, ``rl_zoo3.enjoy``) is decoded into a MuJoCo state
+instead. Either way ``step`` advances every row through the env's own ``step`` (its physics, reward and
+termination code, not a copy of its formulas) on one ``MjData`` per row.
 
 Letters: ``M`` rows, ``S`` obs dim, ``A`` action dim, ``Z`` state dim (the layout below).
 
 A row of the state ``Z`` (float64, so the horizon keeps MuJoCo's precision)::
 
-    [ qpos (nq) | qvel (nv) | act (na) | qacc_warmstart (nv) | pre-step fields ]
+    [ qpos (nq) | qvel (nv) | act (na) | qacc_warmstart (nv) | pre-step fields | steps left (1) ]
 
 The first four are what ``mj_step`` reads (``mj_getState`` order). The constraint solver's warm start matters
 for Humanoid (PGS solver, 50 iterations: the result depends on where it starts), so it rides along through the
 horizon. "Pre-step fields" are derived quantities that an env's ``step`` reads *before* it simulates: Ant reads
 the torso's ``xpos`` and Humanoid the bodies' ``xipos`` for their forward velocity. After a real step those hold
 the kinematics of the last RK4 stage, not of the final state, so they cannot be recomputed from qpos; the model
-carries them from one imagined step to the next exactly as the real env keeps them in its ``MjData``.
+carries them from one imagined step to the next exactly as the real env keeps them in its ``MjData``. "Steps left"
+counts the steps before the env's time limit truncates the episode (``inf`` where unknown: an observation carries no
+step count); a sparse id pays the truncating step's reward, as its wrapper does.
 
 Adding an env: :func:`register_decoder` (see ``docs/simulator.md``).
 """
@@ -25,10 +28,12 @@ Adding an env: :func:`register_decoder` (see ``docs/simulator.md``).
 from __future__ import annotations
 
 import importlib
+import inspect
 import itertools
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import Any
 
 import gymnasium as gym
 import mujoco
@@ -36,9 +41,29 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
+from gymnasium.envs.registration import load_env_creator
+from gymnasium.wrappers import (
+    HumanRendering,
+    OrderEnforcing,
+    PassiveEnvChecker,
+    RecordEpisodeStatistics,
+    RecordVideo,
+    RenderCollection,
+    TimeLimit,
+)
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import (
+    DummyVecEnv,
+    VecCheckNan,
+    VecEnv,
+    VecEnvWrapper,
+    VecMonitor,
+    VecNormalize,
+    VecVideoRecorder,
+)
 
 from sb3_vsmbrl.dynamics.base import ModelStep, OnboardModel
-from sb3_vsmbrl.envs.sparse import SPARSE_BASE_IDS
+from sb3_vsmbrl.envs.sparse import SPARSE_BASE_IDS, SparseReward
 
 # (M, S) float64 observations -> qpos (M, nq), qvel (M, nv)
 DecodeFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
@@ -54,6 +79,37 @@ _UNSTABLE = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
 #: ends the episode pays its dense reward); "dense" plans on the base env's dense reward.
 SIMULATOR_SPARSE_MODES = ("last", "dense")
 
+#: The only wrappers a training env may have: they leave observations, actions and the physics as the env makes
+#: them, and rewards too but for SparseReward, whose convention the model follows (its mode is checked by VSMBRL).
+NEUTRAL_WRAPPERS: tuple[type, ...] = (
+    TimeLimit,
+    OrderEnforcing,
+    PassiveEnvChecker,
+    RecordEpisodeStatistics,
+    RecordVideo,
+    HumanRendering,
+    RenderCollection,
+    Monitor,
+    SparseReward,
+)
+#: The same for VecEnv wrappers (VecNormalize, VecFrameStack ... change the observations the model decodes).
+NEUTRAL_VEC_WRAPPERS: tuple[type, ...] = (VecMonitor, VecCheckNan, VecVideoRecorder)
+#: Constructor arguments of Gymnasium's MuJoCo envs that change how an episode starts or how it is drawn, never what
+#: a step does: the model plans from whatever state it is given, so they may differ from the defaults.
+NEUTRAL_KWARGS: frozenset[str] = frozenset(
+    {
+        "render_mode",
+        "width",
+        "height",
+        "camera_id",
+        "camera_name",
+        "default_camera_config",
+        "max_geom",
+        "visual_options",
+        "reset_noise_scale",
+    }
+)
+
 
 @dataclass(frozen=True)
 class ObsDecoder:
@@ -67,6 +123,7 @@ class ObsDecoder:
     :param lossy_name: the counter's name
     :param pre_step_fields: ``MjData`` fields the env's ``step`` reads before it simulates (see the module doc)
     :param sparse: the id pays its reward only on the episode's last step (:mod:`sb3_vsmbrl.envs.sparse`)
+    :param neutral_kwargs: constructor arguments of the env, besides :data:`NEUTRAL_KWARGS`, that change no step
     """
 
     decode: DecodeFn
@@ -76,6 +133,7 @@ class ObsDecoder:
     lossy_name: str = "lossy_obs"
     pre_step_fields: tuple[str, ...] = ()
     sparse: bool = False
+    neutral_kwargs: frozenset[str] = frozenset()
 
 
 _DECODERS: dict[str, ObsDecoder] = {}
@@ -91,6 +149,7 @@ def register_decoder(
     lossy_name: str = "lossy_obs",
     pre_step_fields: Sequence[str] = (),
     sparse: bool = False,
+    neutral_kwargs: Iterable[str] = (),
 ) -> None:
     """Teach :class:`SimulatorModel` a new env id (or replace the decoder of a known one).
 
@@ -105,13 +164,23 @@ def register_decoder(
     :param lossy: optional (M, S) -> (M,) bool, rows the observation cannot describe exactly
     :param lossy_name: name of the diagnostics counter of ``lossy`` rows
     :param pre_step_fields: ``MjData`` fields (e.g. ``"xpos"``) that ``env.step`` reads before simulating
-    :param sparse: pay the reward only on terminating steps (see :data:`SIMULATOR_SPARSE_MODES`)
+    :param sparse: pay the reward only on the episode's last step (see :data:`SIMULATOR_SPARSE_MODES`)
+    :param neutral_kwargs: constructor arguments, besides :data:`NEUTRAL_KWARGS`, that only change how an episode
+        starts (e.g. the range a command is drawn from at reset): a training env may set them to anything. Any
+        other argument must keep the value the model's own env (``gym.make(base_env_id)``) has.
     """
     for field in pre_step_fields:
         if not hasattr(mujoco.MjData, field):
             raise ValueError(f"register_decoder({env_id!r}): MjData has no field {field!r}")
     _DECODERS[env_id] = ObsDecoder(
-        decode, int(obs_dim), base_env_id or env_id, lossy, lossy_name, tuple(pre_step_fields), sparse
+        decode,
+        int(obs_dim),
+        base_env_id or env_id,
+        lossy,
+        lossy_name,
+        tuple(pre_step_fields),
+        sparse,
+        frozenset(neutral_kwargs),
     )
 
 
@@ -221,10 +290,122 @@ for _sparse_id, _base_id in SPARSE_BASE_IDS.items():
         lossy_name=_base.lossy_name,
         pre_step_fields=_base.pre_step_fields,
         sparse=True,
+        neutral_kwargs=_base.neutral_kwargs,
     )
 
 #: The ids supported out of the box; :func:`registered_env_ids` adds those registered later.
 SUPPORTED_ENV_IDS: tuple[str, ...] = tuple(registered_env_ids())
+
+
+# ------------------------------------------------------------------ what a training env is (SimulatorModel.check_env)
+@dataclass
+class _EnvFacts:
+    """What :meth:`SimulatorModel.check_env` reads of one training env, in this process or through VecEnv calls.
+
+    ``wrappers`` outermost first (a class, or the entry point of one that could not be imported); None where they
+    cannot be seen. ``unwrapped``: its class, None if unknown; ``args``: its constructor arguments (from
+    ``EzPickle``, which every Gymnasium MuJoCo env records), None if not recorded; ``sparse_mode``: the mode of its
+    outermost SparseReward, None without one.
+    """
+
+    wrappers: list[type | str] | None
+    sparse_mode: str | None
+    unwrapped: type | None
+    args: tuple[tuple[Any, ...], dict[str, Any]] | None
+    frame_skip: Any
+    dt: Any
+    fullpath: Any
+
+
+def _recorded_args(env: gym.Env) -> tuple[tuple[Any, ...], dict[str, Any]] | None:
+    """The (positional, keyword) constructor arguments ``EzPickle`` recorded on ``env``; None if it did not."""
+    recorded = vars(env)
+    return (recorded["_ezpickle_args"], recorded["_ezpickle_kwargs"]) if "_ezpickle_args" in recorded else None
+
+
+def _local_facts(env: gym.Env) -> _EnvFacts:
+    wrappers: list[type | str] = []
+    modes: list[str] = []
+    inner = env
+    while isinstance(inner, gym.Wrapper):
+        wrappers.append(type(inner))
+        modes += [inner.mode] if isinstance(inner, SparseReward) else []
+        inner = inner.env
+    args = _recorded_args(inner)
+    return _EnvFacts(
+        wrappers,
+        modes[0] if modes else None,
+        type(inner),
+        args,
+        getattr(inner, "frame_skip", None),
+        getattr(inner, "dt", None),
+        getattr(inner, "fullpath", None),
+    )
+
+
+def _wrapper_class(entry_point: Any) -> type | str:
+    try:
+        creator = load_env_creator(entry_point) if isinstance(entry_point, str) else entry_point
+    except Exception:  # not importable here: keep the name for the message
+        return str(entry_point)
+    return creator if isinstance(creator, type) else str(entry_point)
+
+
+def _remote_facts(env: VecEnv) -> list[_EnvFacts]:
+    """The facts of envs that live elsewhere (SubprocVecEnv), through ``get_attr``: the wrappers from each env's
+    ``spec`` (those ``gym.make`` applies, then ``additional_wrappers``), the rest from the unwrapped env."""
+
+    def attr(name: str) -> list[Any]:
+        # get_attr of a missing attribute would kill a SubprocVecEnv worker: ask first.
+        return env.get_attr(name) if env.has_attr(name) else [None] * env.num_envs
+
+    facts = []
+    specs, args, kwargs = attr("spec"), attr("_ezpickle_args"), attr("_ezpickle_kwargs")
+    sparse = env.env_is_wrapped(SparseReward)
+    modes = env.get_attr("mode") if all(sparse) else [None] * env.num_envs
+    columns = zip(specs, attr("frame_skip"), attr("dt"), attr("fullpath"), strict=True)
+    for i, (spec, frame_skip, dt, fullpath) in enumerate(columns):
+        wrappers: list[type | str] | None = None
+        unwrapped = None
+        if spec is not None:
+            wrappers = [_wrapper_class(w.entry_point) for w in reversed(spec.additional_wrappers)]
+            wrappers += [TimeLimit] if spec.max_episode_steps is not None else []
+            wrappers += [OrderEnforcing] if spec.order_enforce else []
+            wrappers += [] if spec.disable_env_checker else [PassiveEnvChecker]
+            entry = _wrapper_class(spec.entry_point)
+            unwrapped = entry if isinstance(entry, type) else None
+        recorded = (args[i], kwargs[i] or {}) if args[i] is not None else None
+        mode = modes[i] if sparse[i] else None
+        if sparse[i] and not all(sparse):
+            mode = "<one of several envs>"  # get_attr("mode") of an env without SparseReward would fail: refuse
+        facts.append(_EnvFacts(wrappers, mode, unwrapped, recorded, frame_skip, dt, fullpath))
+    return facts
+
+
+def _same(a: Any, b: Any) -> bool:
+    """Equal values, numpy arrays and nested containers included (a tuple equals the list of its items)."""
+    if a is b:
+        return True
+    try:
+        if isinstance(a, dict) and isinstance(b, dict):
+            return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+        if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+            return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+        if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+            return bool(np.array_equal(a, b))
+        return bool(a == b)
+    except Exception:  # values that cannot be compared are different
+        return False
+
+
+def _named_args(cls: type, args: tuple[tuple[Any, ...], dict[str, Any]]) -> dict[str, Any]:
+    """``EzPickle``'s (positional, keyword) constructor arguments of ``cls``, by parameter name."""
+    positional, keywords = args
+    names = [
+        p.name for p in inspect.signature(cls).parameters.values() if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)
+    ]
+    named = {names[i] if i < len(names) else f"<argument {i}>": value for i, value in enumerate(positional)}
+    return {**named, **keywords}
 
 
 class SimulatorModel(OnboardModel):
@@ -232,8 +413,9 @@ class SimulatorModel(OnboardModel):
 
     One unwrapped env instance provides ``step`` (physics, reward, termination); a pool of ``MjData``, one per
     row and grown on demand, holds the rows, and each row's ``MjData`` is swapped into the env for its step.
-    Nothing is kept between calls but that scratch memory and the diagnostics counters: each ``step`` writes
-    the full state from ``Z`` before simulating. The physics is deterministic, so ``generator`` is unused.
+    Nothing is kept between calls but that scratch memory, the diagnostics counters and the env states offered
+    for the next ``reset`` (:meth:`plan_next_from_env`): each ``step`` writes the full state from ``Z`` before
+    simulating. The physics is deterministic, so the third argument of ``step`` is unused.
 
     :param env_id: a registered id (:data:`SUPPORTED_ENV_IDS`, or one added with :func:`register_decoder`)
     :param action_space: the agent's action space; actions in [-1, 1] are mapped to its bounds as SB3's
@@ -308,11 +490,20 @@ class SimulatorModel(OnboardModel):
             shape = getattr(probe, name).shape
             self._fields.append((name, slice(start, start + int(np.prod(shape))), shape))
             start += int(np.prod(shape))
-        self.state_dim = start
+        self._steps_left = start  # the column of Z that counts the steps before the time limit
+        self.state_dim = start + 1
         self._pool: list[mujoco.MjData] = []
         # Each pool row's instability counters, held as views: reading them costs far less than data.warning[...].
         self._warnings: list[tuple[mujoco.MjWarningStat, ...]] = []
-        self._counts = {"decoded_obs": 0, self.decoder.lossy_name: 0, "unstable_steps": 0}
+        self._counts = {
+            "env_states": 0,
+            "unmatched_env_states": 0,
+            "decoded_obs": 0,
+            self.decoder.lossy_name: 0,
+            "unstable_steps": 0,
+        }
+        # (B, S) observations and the (B, Z) env states they were made from, for the next reset (plan_next_from_env)
+        self._offered: tuple[np.ndarray, np.ndarray] | None = None
         # env.step runs on the env's ``data`` attribute, so each thread swaps rows into its own instance.
         self._thread_envs = [self.env] + [gym.make(self.decoder.base_env_id).unwrapped for _ in range(n_threads - 1)]
         self._executor = ThreadPoolExecutor(n_threads) if n_threads > 1 else None
@@ -334,21 +525,74 @@ class SimulatorModel(OnboardModel):
         for name, columns, _ in self._fields:
             out[columns] = getattr(data, name).reshape(-1)
 
-    def state_from_mjdata(self, datas: Sequence[mujoco.MjData]) -> th.Tensor:
+    def state_from_mjdata(self, datas: Sequence[mujoco.MjData], steps_left: Sequence[float] | None = None) -> th.Tensor:
         """(M, Z) states of real ``MjData`` (e.g. a real env's ``env.unwrapped.data``): exact, with the warm start
-        and the pre-step fields that an observation cannot carry."""
+        and the pre-step fields that an observation cannot carry.
+
+        :param steps_left: per row, the steps before the env's time limit truncates the episode; default unknown
+        """
         z = np.zeros((len(datas), self.state_dim))  # (M, Z)
         for row, data in zip(z, datas, strict=True):
             self._encode(data, row)
+        z[:, self._steps_left] = np.inf if steps_left is None else np.asarray(steps_left, dtype=np.float64)
         return th.as_tensor(z, device=self.device)
+
+    def env_states(self, env: VecEnv) -> th.Tensor:
+        """(B, Z) states of a VecEnv's envs, read from their own ``MjData`` (through ``get_attr``, so a
+        ``SubprocVecEnv`` works too: each ``MjData`` is pickled, about 0.7 MB for the built-in envs).
+
+        The steps left before the time limit are read from each env's ``TimeLimit`` where the model pays a sparse
+        reward (the only use it has); elsewhere they stay unknown.
+        """
+        steps_left: list[float] | None = None
+        if self.decoder.sparse and self.sparse_mode == "last":
+            limited = env.env_is_wrapped(TimeLimit)
+            steps_left = [np.inf] * env.num_envs
+            indices = [i for i, wrapped in enumerate(limited) if wrapped]
+            if indices:
+                # The outermost TimeLimit (check_env makes sure no TimeLimit sits outside the SparseReward).
+                limits = env.get_attr("_max_episode_steps", indices)
+                elapsed = env.get_attr("_elapsed_steps", indices)
+                for i, limit, done in zip(indices, limits, elapsed, strict=True):
+                    steps_left[i] = float(limit - done)
+        return self.state_from_mjdata(env.get_attr("data"), steps_left)
+
+    def plan_next_from_env(self, env: VecEnv, obs: np.ndarray) -> None:
+        """Offer the env's own states for the next :meth:`reset`, which is given ``obs`` (B, S), the observations
+        ``env`` last returned, each repeated once per candidate; VSMBRL calls this before every planning call of
+        ``learn``. That reset then starts from the true states instead of decoding: exact where the observation is
+        lossy (clipped velocities), with the solver's warm start and the pre-step fields of the real ``MjData``.
+
+        The offer is used by the next reset only, and only if that reset's observations are ``obs`` row for row
+        (otherwise the reset decodes as usual and counts the rows as ``unmatched_env_states``).
+        """
+        o = np.array(obs, dtype=np.float64)  # (B, S) a copy: the VecEnv reuses its observation buffer
+        if o.ndim != 2 or o.shape[0] != env.num_envs:
+            raise ValueError(f"plan_next_from_env: expected ({env.num_envs}, S) observations, got {o.shape}")
+        self._offered = (o, self.env_states(env).cpu().numpy())
+
+    def _take_offer(self, o: np.ndarray) -> np.ndarray | None:
+        """(M, Z) states of the offered env states if ``o`` (M, S) are their observations, each repeated; else None."""
+        offered, self._offered = self._offered, None
+        if offered is None:
+            return None
+        obs, z = offered  # (B, S), (B, Z)
+        repeats = o.shape[0] // obs.shape[0]
+        if repeats * obs.shape[0] != o.shape[0] or not np.array_equal(np.repeat(obs, repeats, axis=0), o):
+            self._counts["unmatched_env_states"] += o.shape[0]
+            return None
+        self._counts["env_states"] += o.shape[0]
+        return np.repeat(z, repeats, axis=0)
 
     def reset(self, obs: th.Tensor) -> th.Tensor:
         """(M, S) observations -> (M, Z) float64 states.
 
-        Each row becomes the ``MjData`` a just-reset env with that observation holds: qpos/qvel from the
-        decoder, ``act`` and warm start 0, pre-step fields from ``mj_forward``. After a real step the env would
-        instead hold the last RK4 stage's kinematics and the solver's warm start; see docs/simulator.md for what
-        that changes (Ant's and Humanoid's first imagined step, nothing else).
+        Offered env states (:meth:`plan_next_from_env`) are used as they are when ``obs`` are their observations.
+        Otherwise each row becomes the ``MjData`` a just-reset env with that observation holds: qpos/qvel from
+        the decoder, ``act`` and warm start 0, pre-step fields from ``mj_forward``, steps left unknown. After a real
+        step the env would instead hold the last RK4 stage's kinematics and the solver's warm start; see
+        docs/simulator.md for what that changes (Ant's and Humanoid's first imagined step, Humanoid's and
+        Cassie's warm start) besides clipped velocities.
         """
         if obs.ndim != 2 or obs.shape[1] != self.decoder.obs_dim:
             raise ValueError(
@@ -356,11 +600,15 @@ class SimulatorModel(OnboardModel):
                 f"got {tuple(obs.shape)}"
             )
         o = obs.detach().to("cpu", th.float64).numpy()  # (M, S)
+        offered = self._take_offer(o)
+        if offered is not None:
+            return th.as_tensor(offered, device=obs.device)
         qpos, qvel = self.decoder.decode(o)  # (M, nq), (M, nv)
         m = self.model
         z = np.zeros((o.shape[0], self.state_dim))  # (M, Z) act and warm start stay 0
         z[:, : m.nq] = qpos
         z[:, m.nq : m.nq + m.nv] = qvel
+        z[:, self._steps_left] = np.inf
         if self._fields:
             for row, data in zip(z, self._datas(o.shape[0]), strict=True):
                 mujoco.mj_setState(m, data, row[: self._n_mj_state], _STATE_SPEC)
@@ -371,7 +619,7 @@ class SimulatorModel(OnboardModel):
             self._counts[self.decoder.lossy_name] += int(self.decoder.lossy(o).sum())
         return th.as_tensor(z, device=obs.device)
 
-    def step(self, state: th.Tensor, actions: th.Tensor, generator: th.Generator | None = None) -> ModelStep:
+    def step(self, state: th.Tensor, actions: th.Tensor, noise: Any = None) -> ModelStep:
         """(M, Z) states, (M, A) actions in [-1, 1] -> next states (float64), obs and rewards (float32), terminated.
 
         A row whose physics MuJoCo flags as unstable (it then resets that ``MjData``) comes back as NaN, so the
@@ -384,6 +632,7 @@ class SimulatorModel(OnboardModel):
         obs = np.empty((rows, self.decoder.obs_dim))  # (M, S)
         reward = np.empty(rows)  # (M,)
         terminated = np.zeros(rows, dtype=bool)  # (M,)
+        z_next[:, self._steps_left] = z[:, self._steps_left] - 1.0  # before the rows: an unstable row becomes all NaN
         out = (z_next, obs, reward, terminated)
         self._datas(rows)  # grow the pool here, never from two threads at once
         if self._executor is None:
@@ -397,11 +646,10 @@ class SimulatorModel(OnboardModel):
             )
         self._counts["unstable_steps"] += unstable
         if self.decoder.sparse and self.sparse_mode == "last":
-            # SparseReward(mode="last") pays a step's dense reward only when the episode ends there. The model
-            # sees terminations but not the time limit (an observation carries no step count), so it pays 0 where
-            # the real env would pay a truncating step: for SparseReacher, which never terminates, every imagined
-            # reward is 0, just as on every real step but the 50th.
-            reward = np.where(terminated, reward, 0.0)
+            # SparseReward(mode="last") pays a step's dense reward only when the episode ends there: by termination,
+            # or by truncation where the state knows the steps left (an env state does, a decoded observation does
+            # not: from an observation alone a truncating step is paid 0).
+            reward = np.where(terminated | (z_next[:, self._steps_left] == 0.0), reward, 0.0)
         device = state.device
         return ModelStep(
             th.as_tensor(z_next, device=device),
@@ -430,9 +678,85 @@ class SimulatorModel(OnboardModel):
                 unstable += 1
         return unstable
 
-    def diagnostics(self) -> dict[str, float]:
-        """Running counts: decoded rows, lossy ones (clipped velocities or an ambiguous angle), unstable steps.
+    def check_env(self, env: VecEnv | gym.Env) -> None:
+        """Refuse a training env the model does not copy: planned on other physics, rewards or observations.
 
-        The planner decodes each real observation once per candidate, so counts are in rows (B * N per call).
+        Checked, for every env of a VecEnv: its VecEnv and gym wrappers (only :data:`NEUTRAL_VEC_WRAPPERS` and
+        :data:`NEUTRAL_WRAPPERS`; a SparseReward must sit outside the time limit), the observation shape, the
+        unwrapped env's class and its constructor arguments against the model's own env (those in
+        :data:`NEUTRAL_KWARGS` and the decoder's ``neutral_kwargs`` may differ), and its ``frame_skip``, ``dt``
+        and model file. Envs in a subprocess are seen through their ``spec`` and ``get_attr``.
+
+        :raises ValueError: naming the wrapper or the constructor argument
+        """
+        where = f"env: dynamics='simulator' models {self.env_id!r} as gym.make({self.decoder.base_env_id!r}) builds it"
+        if isinstance(env, VecEnv):
+            inner = env
+            while isinstance(inner, VecEnvWrapper):
+                if isinstance(inner, VecNormalize):
+                    raise ValueError(
+                        "dynamics='simulator' rebuilds MuJoCo states from raw observations: do not use VecNormalize"
+                    )
+                if not isinstance(inner, NEUTRAL_VEC_WRAPPERS):
+                    raise ValueError(
+                        f"{where}; the VecEnv wrapper {type(inner).__name__} changes what it sees "
+                        f"(allowed: {[w.__name__ for w in NEUTRAL_VEC_WRAPPERS]})"
+                    )
+                inner = inner.venv
+            facts = [_local_facts(e) for e in inner.envs] if isinstance(inner, DummyVecEnv) else _remote_facts(env)
+        else:
+            facts = [_local_facts(env)]
+        for i, fact in enumerate(facts):
+            self._check_facts(fact, f"{where}; env {i}")
+        if env.observation_space.shape != (self.decoder.obs_dim,):
+            raise ValueError(f"{where}: observations of shape ({self.decoder.obs_dim},), got {env.observation_space.shape}")
+
+    def _check_facts(self, fact: _EnvFacts, where: str) -> None:
+        if fact.wrappers is None:
+            raise ValueError(
+                f"{where} has no spec, so its wrappers cannot be seen from this process: build it with gym.make, "
+                "or use a DummyVecEnv"
+            )
+        names = [w.__name__ if isinstance(w, type) else w for w in fact.wrappers]
+        for wrapper, name in zip(fact.wrappers, names, strict=True):
+            if not (isinstance(wrapper, type) and issubclass(wrapper, NEUTRAL_WRAPPERS)):
+                raise ValueError(
+                    f"{where} is wrapped in {name}, which may change its observations, rewards, actions or dynamics "
+                    f"(wrappers: {names}; allowed: {[w.__name__ for w in NEUTRAL_WRAPPERS]})"
+                )
+        classes = [w for w in fact.wrappers if isinstance(w, type)]
+        sparse = [i for i, w in enumerate(classes) if issubclass(w, SparseReward)]
+        if sparse and any(issubclass(w, TimeLimit) for w in classes[: sparse[0]]):
+            raise ValueError(
+                f"{where}: a TimeLimit outside SparseReward hides the episode's last step from it (wrappers: {names}); "
+                "pass max_episode_steps to gym.make of the sparse id instead"
+            )
+        if (fact.sparse_mode or "dense") != (self.sparse_mode if self.decoder.sparse else "dense"):
+            env_pays = "the dense reward" if fact.sparse_mode is None else f"SparseReward(mode={fact.sparse_mode!r})"
+            model_pays = f"sparse_mode={self.sparse_mode!r}" if self.decoder.sparse else "the dense reward"
+            raise ValueError(f"{where}: the env pays {env_pays}, the model {model_pays}")
+        own = self.env
+        if fact.unwrapped is not None and fact.unwrapped is not type(own):
+            raise ValueError(f"{where}: the env is a {fact.unwrapped.__name__}, the model steps a {type(own).__name__}")
+        if fact.args is not None and _recorded_args(own) is not None:
+            cls = type(own)
+            theirs = _named_args(cls, fact.args)
+            ours = _named_args(cls, _recorded_args(own) or ((), {}))
+            neutral = NEUTRAL_KWARGS | self.decoder.neutral_kwargs
+            for name in sorted(set(theirs) | set(ours)):
+                if name not in neutral and not _same(theirs.get(name), ours.get(name)):
+                    raise ValueError(
+                        f"{where}: the env was built with {name}={theirs.get(name)!r}, the model with "
+                        f"{name}={ours.get(name)!r} (non-default env arguments are not supported)"
+                    )
+        for name, value in (("frame_skip", fact.frame_skip), ("dt", fact.dt), ("fullpath", fact.fullpath)):
+            if value is not None and not _same(value, getattr(own, name)):
+                raise ValueError(f"{where}: the env has {name}={value!r}, the model {name}={getattr(own, name)!r}")
+
+    def diagnostics(self) -> dict[str, float]:
+        """Running counts, in rows (the planner resets each real observation once per candidate, B * N per call):
+        rows planned from an env's own state (``env_states``) and offers whose observations did not match
+        (``unmatched_env_states``, 0 unless the pairing is broken); decoded rows, the lossy ones among them
+        (clipped velocities or an ambiguous angle); unstable steps.
         """
         return {key: float(value) for key, value in self._counts.items()}

@@ -6,7 +6,14 @@ from typing import Any
 
 from gymnasium.envs.registration import register, registry
 
-from sb3_vsmbrl.envs.sparse import SPARSE_BASE_IDS, SparseReward, base_env_id, dense_eval_kwargs, make_sparse_env
+from sb3_vsmbrl.envs.sparse import (
+    SPARSE_BASE_IDS,
+    SparseReward,
+    base_env_id,
+    dense_eval_kwargs,
+    make_sparse_env,
+    sparse_spec,
+)
 
 __all__ = ["SPARSE_BASE_IDS", "SparseReward", "base_env_id", "dense_eval_kwargs", "make_sparse_env", "register_env"]
 
@@ -18,9 +25,17 @@ def register_env(env_id: str, entry_point: str, **kwargs: Any) -> None:
         register(id=env_id, entry_point=entry_point, **kwargs)
 
 
-# No max_episode_steps here: the base env's own time limit sits inside SparseReward, which must see the last step.
+# The base env with its time limit, then SparseReward outside it (an additional wrapper), which so sees the step
+# that truncates the episode, also when gym.make is given max_episode_steps.
 for _sparse_id, _base_id in SPARSE_BASE_IDS.items():
-    register_env(_sparse_id, "sb3_vsmbrl.envs.sparse:make_sparse_env", kwargs={"base_id": _base_id})
+    _spec = sparse_spec(_sparse_id, _base_id)
+    register_env(
+        _sparse_id,
+        str(_spec.entry_point),
+        max_episode_steps=_spec.max_episode_steps,
+        kwargs=_spec.kwargs,
+        additional_wrappers=_spec.additional_wrappers,
+    )
 
 # Cassie (sb3_vsmbrl/envs/cassie.py, docs/cassie.md): 300 steps of 30 ms = cassie.TIME_LIMIT (9 s). The Menagerie
 # model is looked up when an env is built, so registering needs neither the model nor mujoco-menagerie.

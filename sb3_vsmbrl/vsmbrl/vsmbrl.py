@@ -429,11 +429,6 @@ class VSMBRL(SAC):
                 f"env: wrapped in SparseReward(mode={env_mode!r}), but env_id={self.env_id!r} is a dense id, so the "
                 "simulator would plan on dense rewards: pass the sparse id as env_id (e.g. 'SparseHopper-v5')"
             )
-        if self.env is not None and env_mode is None and model.decoder.sparse:
-            raise ValueError(
-                f"env: env_id={self.env_id!r} is a sparse id, but the env is not wrapped in SparseReward, so the "
-                "simulator would plan on sparse rewards for an env that pays dense ones"
-            )
         if self.env is not None:
             model.check_env(self.env)
         return model
