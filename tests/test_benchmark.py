@@ -366,3 +366,63 @@ def test_a_stop_signal_ends_the_workers_and_leaves_runs_finished_or_redoable(tmp
     monkeypatch.setattr(learn, "_finish", lambda *args: None)
     run_sweep(specs, out, workers=1, report=lambda _: None)
     assert ran == [s for s in specs if s not in finished]
+
+
+def _finished_run(out, spec):
+    """A run folder as a finished run leaves it, written directly (no training)."""
+    steps = range(0, spec.n_timesteps + 1, spec.eval_freq)
+    rows = [dict.fromkeys(learn.EVAL_FIELDS, 1.5) | {"timesteps": t} for t in steps]
+    learn.write_run(out / spec.relpath, rows, {"fingerprint": spec.fingerprint(), "spec": {}, "wall_time_s": 2.0})
+
+
+def _edit_csv(run_dir, edit):
+    path = run_dir / "eval.csv"
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join(edit(lines)) + "\n")
+
+
+CORRUPTIONS = {
+    "renamed header": lambda d: _edit_csv(d, lambda ls: [ls[0].replace("return_mean,", "return,", 1), *ls[1:]]),
+    "done.json holds []": lambda d: (d / "done.json").write_text("[]"),
+    "done.json cut short": lambda d: (d / "done.json").write_text('{"fingerprint": "'),
+    "done.json wall time a string": lambda d: (d / "done.json").write_text(
+        json.dumps({**json.loads((d / "done.json").read_text()), "wall_time_s": "soon"})
+    ),
+    "non-number in the middle": lambda d: _edit_csv(d, lambda ls: [*ls[:2], ls[2].replace("1.5", "abc", 1), *ls[3:]]),
+    "nan in the middle": lambda d: _edit_csv(d, lambda ls: [*ls[:2], ls[2].replace("1.5", "nan", 1), *ls[3:]]),
+    "short last row": lambda d: _edit_csv(d, lambda ls: [*ls[:-1], ",".join(ls[-1].split(",")[:3])]),
+    "long last row": lambda d: _edit_csv(d, lambda ls: [*ls[:-1], ls[-1] + ",7"]),
+    "header only": lambda d: _edit_csv(d, lambda ls: ls[:1]),
+    "steps out of order": lambda d: _edit_csv(d, lambda ls: [ls[0], ls[2], ls[1], *ls[3:]]),
+    "not text": lambda d: (d / "eval.csv").write_bytes(b"\xff\xfe\x00\x00garbage"),
+}
+
+
+@pytest.mark.parametrize("corruption", sorted(CORRUPTIONS))
+def test_a_corrupt_run_is_unfinished_listed_as_todo_skipped_and_redone(tmp_path, capsys, monkeypatch, corruption):
+    out = tmp_path / "sweep"
+    spec, other = (make_spec(SMOKE, SMOKE.envs[0], "sac", seed) for seed in (0, 1))
+    for s in (spec, other):
+        _finished_run(out, s)
+    assert learn.is_done(out / spec.relpath, spec)
+    CORRUPTIONS[corruption](out / spec.relpath)
+    assert not learn.is_done(out / spec.relpath, spec) and learn.is_done(out / other.relpath, other)
+    with pytest.raises(learn.BadRun):
+        learn.load_run(out / spec.relpath, spec)
+
+    # --list shows it as not done, and why.
+    assert learn.main(["--preset", "smoke", "--list", "--methods", "sac", "--out", str(out)]) == 0
+    listed = capsys.readouterr().out.strip().splitlines()
+    assert listed[0].startswith("todo") and "(" in listed[0] and listed[1].startswith("done")
+    # The aggregate leaves it out with a warning, and says so in the table.
+    with pytest.warns(UserWarning, match="left out as not finished"):
+        report.aggregate(out, [spec, other])
+    summary = _rows(out / "summary.csv")
+    assert [(r["method"], r["n_seeds"]) for r in summary] == [("sac", "1")]
+    assert f"- {spec.env_id} sac seed 0 (" in (out / "table.md").read_text()
+    # A sweep redoes it, and it alone.
+    ran = []
+    monkeypatch.setattr(learn, "run_job", lambda s, run_dir, threads: ran.append(s) or {})
+    monkeypatch.setattr(learn, "_finish", lambda *args: None)
+    run_sweep([spec, other], out, report=lambda _: None)
+    assert ran == [spec]

@@ -21,7 +21,9 @@ import argparse
 import copy
 import csv
 import hashlib
+import itertools
 import json
+import math
 import os
 import platform
 import re
@@ -30,6 +32,7 @@ import sys
 import threading
 import time
 import traceback
+import warnings
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from contextlib import contextmanager
@@ -425,16 +428,74 @@ def write_run(run_dir: Path, rows: list[dict[str, float]], done: dict[str, Any] 
         os.replace(tmp, run_dir / "done.json")
 
 
-def is_done(run_dir: Path, spec: RunSpec) -> bool:
-    """True when ``run_dir`` holds a finished run with ``spec``'s settings and an evaluation log that reaches the
-    budget (a second sweep writing the same folder could otherwise leave a short log beside a finished run's marker)."""
+class BadRun(ValueError):
+    """A run folder's files do not hold a finished run of the settings asked for; the message says why."""
+
+
+def load_run(run_dir: Path, spec: RunSpec) -> tuple[list[dict[str, float]], dict[str, Any]]:
+    """The evaluation rows and the ``done.json`` of a finished run of ``spec``, once they validate: ``done.json`` an
+    object with ``spec``'s fingerprint, ``eval.csv`` with every column of :data:`EVAL_FIELDS`, every value a finite
+    number, steps that increase up to the budget. Whatever else a folder holds (a run cut short, a second sweep's
+    log beside another's marker, a file edited by hand) makes the run unfinished, so a sweep redoes it.
+
+    :raises BadRun: naming the first thing that does not validate
+    """
     try:
-        done = json.loads((run_dir / "done.json").read_text())
+        text = (run_dir / "done.json").read_text()
+    except OSError:
+        raise BadRun("no done.json") from None
+    try:
+        done = json.loads(text)
+    except ValueError as error:
+        raise BadRun(f"done.json is not JSON ({error})") from None
+    if not isinstance(done, dict):
+        raise BadRun(f"done.json holds a {type(done).__name__}, not an object")
+    if done.get("fingerprint") != spec.fingerprint():
+        raise BadRun(f"done.json has fingerprint {done.get('fingerprint')!r}, the settings {spec.fingerprint()!r}")
+    wall = done.get("wall_time_s", 0.0)
+    if isinstance(wall, bool) or not isinstance(wall, (int, float)) or not math.isfinite(wall):
+        raise BadRun(f"done.json: wall_time_s = {wall!r} is not a number")
+    rows: list[dict[str, float]] = []
+    try:
         with open(run_dir / "eval.csv", newline="") as file:
-            rows = list(csv.DictReader(file))
-    except (OSError, ValueError):
+            reader = csv.DictReader(file)
+            missing = [name for name in EVAL_FIELDS if name not in (reader.fieldnames or ())]
+            if missing:
+                raise BadRun(f"eval.csv has no column {missing} (header {reader.fieldnames})")
+            for row in reader:
+                where = f"eval.csv line {reader.line_num}"
+                if None in row:
+                    raise BadRun(f"{where}: more values than columns")
+                values = {}
+                for name in EVAL_FIELDS:
+                    if row[name] is None:
+                        raise BadRun(f"{where}: no {name} (fewer values than columns)")
+                    try:
+                        values[name] = float(row[name])
+                    except ValueError:
+                        raise BadRun(f"{where}: {name} = {row[name]!r} is not a number") from None
+                    if not math.isfinite(values[name]):
+                        raise BadRun(f"{where}: {name} = {row[name]!r} is not finite")
+                rows.append(values)
+    except (OSError, UnicodeDecodeError, csv.Error) as error:
+        raise BadRun(f"eval.csv cannot be read ({error})") from None
+    steps = [row["timesteps"] for row in rows]
+    if not steps:
+        raise BadRun("eval.csv has no rows")
+    if any(not step.is_integer() for step in steps) or any(b <= a for a, b in itertools.pairwise(steps)):
+        raise BadRun("eval.csv: timesteps are not whole numbers that increase")
+    if steps[-1] != spec.n_timesteps:
+        raise BadRun(f"eval.csv ends at step {steps[-1]:.0f}, the budget is {spec.n_timesteps}")
+    return rows, done
+
+
+def is_done(run_dir: Path, spec: RunSpec) -> bool:
+    """True when ``run_dir`` holds a finished run of ``spec`` whose files validate (:func:`load_run`)."""
+    try:
+        load_run(run_dir, spec)
+    except BadRun:
         return False
-    return done.get("fingerprint") == spec.fingerprint() and bool(rows) and int(rows[-1]["timesteps"]) == spec.n_timesteps
+    return True
 
 
 def code_fingerprint() -> str:
@@ -847,8 +908,13 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"learn: {error}") from error
     if args.list:
         for spec in specs:
-            state = "done" if is_done(out / spec.relpath, spec) else "todo"
-            print(f"{state}  {spec.env_id:34s} {spec.method:28s} seed {spec.seed}  {spec.n_timesteps} steps")
+            state, why = "done", ""
+            try:
+                load_run(out / spec.relpath, spec)
+            except BadRun as error:
+                # A marker whose run does not validate is redone; say why, so that nobody wonders.
+                state, why = "todo", f"  ({error})" if (out / spec.relpath / "done.json").exists() else ""
+            print(f"{state}  {spec.env_id:34s} {spec.method:28s} seed {spec.seed}  {spec.n_timesteps} steps{why}")
         return 0
     status: dict[str, list[RunSpec]] = {"failed": []}
     if not args.aggregate_only:
@@ -872,7 +938,11 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_aggregate:
         from sb3_vsmbrl.benchmark.report import aggregate
 
-        written = aggregate(out, specs, paper_results=args.paper_results)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            written = aggregate(out, specs, paper_results=args.paper_results)
+        for warning in caught:  # a run left out: one line each, without the source line a warning prints
+            print(f"warning: {warning.message}", file=sys.stderr)
         for path in written:
             print(f"wrote {path}")
     return 1 if status["failed"] else 0

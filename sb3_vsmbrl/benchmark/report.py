@@ -23,8 +23,8 @@ file, or for an entry the file lacks, the paper cell reads "n/a (not found)": no
 from __future__ import annotations
 
 import csv
-import json
 import math
+import warnings
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,7 +33,16 @@ from typing import Any
 import numpy as np
 import yaml
 
-from sb3_vsmbrl.benchmark.learn import DYNAMICS, SCORINGS, VARIANT_SEP, RunSpec, is_done, parse_method, split_variant
+from sb3_vsmbrl.benchmark.learn import (
+    DYNAMICS,
+    SCORINGS,
+    VARIANT_SEP,
+    BadRun,
+    RunSpec,
+    load_run,
+    parse_method,
+    split_variant,
+)
 
 #: Column order of the table: the baseline, then the scorings from the paper's baselines to its proposal.
 TABLE_SCORINGS = ("reward_sum", "reward_value", "value_sum")
@@ -84,17 +93,17 @@ class Summary:
 
 
 def read_curve(run_dir: Path, spec: RunSpec) -> Curve:
-    """Load ``eval.csv`` and ``done.json`` of a finished run."""
-    with open(run_dir / "eval.csv", newline="") as file:
-        rows = list(csv.DictReader(file))
-    done = json.loads((run_dir / "done.json").read_text())
-    has_policy = all(r.get("policy_return_mean") not in (None, "") for r in rows)
+    """Load ``eval.csv`` and ``done.json`` of a finished run.
+
+    :raises BadRun: when its files do not validate (:func:`sb3_vsmbrl.benchmark.learn.load_run`)
+    """
+    rows, done = load_run(run_dir, spec)
     return Curve(
         spec=spec,
-        timesteps=np.array([float(r["timesteps"]) for r in rows]),
-        returns=np.array([float(r["return_mean"]) for r in rows]),
+        timesteps=np.array([r["timesteps"] for r in rows]),
+        returns=np.array([r["return_mean"] for r in rows]),
         wall_time_s=float(done.get("wall_time_s", math.nan)),
-        policy_returns=np.array([float(r["policy_return_mean"]) for r in rows]) if has_policy else None,
+        policy_returns=np.array([r["policy_return_mean"] for r in rows]),
         code=str(done.get("code", "unknown")),
     )
 
@@ -300,9 +309,17 @@ def aggregate(out_dir: str | Path, specs: Sequence[RunSpec], paper_results: str 
     :return: the files written
     """
     out = Path(out_dir)
-    finished = [s for s in specs if is_done(out / s.relpath, s)]
-    missing = [s for s in specs if s not in finished]
-    curves = [read_curve(out / s.relpath, s) for s in finished]
+    curves: list[Curve] = []
+    missing: list[tuple[RunSpec, str]] = []  # the runs left out, with why when a marker is there but does not validate
+    for spec in specs:
+        try:
+            curves.append(read_curve(out / spec.relpath, spec))
+        except BadRun as error:
+            if not (out / spec.relpath / "done.json").exists():
+                missing.append((spec, ""))  # not finished yet
+                continue
+            missing.append((spec, f" ({error})"))
+            warnings.warn(f"{out / spec.relpath}: {error}; left out as not finished", stacklevel=2)
     summaries = summarize(curves)
     written: list[Path] = []
 
@@ -344,7 +361,7 @@ def aggregate(out_dir: str | Path, specs: Sequence[RunSpec], paper_results: str 
     lines.append("")
     if missing:
         lines += ["Runs not finished (left out above):", ""]
-        lines += [f"- {s.env_id} {s.method} seed {s.seed}" for s in missing]
+        lines += [f"- {s.env_id} {s.method} seed {s.seed}{why}" for s, why in missing]
         lines.append("")
     table_path = out / "table.md"
     table_path.write_text("\n".join(lines))
