@@ -82,7 +82,8 @@ def test_episode_return_restarts_on_reset() -> None:
 def test_registered_ids_against_base_env(sparse_id: str, max_episode_steps: int | None) -> None:
     """Same seed and actions as the base env: same observations and episode ends, the base env's rewards in
     info, and sparse rewards exactly zero except on the last step. Each id is run to its natural end (a
-    termination for the pendulum and the hopper, the time limit for the reacher) and to a short time limit."""
+    termination for the pendulum and the hopper, the registered time limit for the reacher) and to a short time
+    limit given to gym.make, which truncates the episode on a step that pays (the wrapper sits outside it)."""
     base_id = SPARSE_BASE_IDS[sparse_id]
     kwargs = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
     base = gym.make(base_id, **kwargs)
@@ -97,15 +98,16 @@ def test_registered_ids_against_base_env(sparse_id: str, max_episode_steps: int 
         # The two natural ends: only the reacher never terminates.
         assert base_end == ((False, True) if base_id == "Reacher-v5" else (True, False))
     for mode in ("last", "cumulative", "dense"):
-        env = gym.make(sparse_id, mode=mode) if max_episode_steps is None else make_sparse_env(base_id, mode, **kwargs)
-        rewards, dense, terminated, truncated = run_episode(env, seed=3)
-        assert (terminated, truncated) == base_end
-        np.testing.assert_array_equal(dense, base_rewards)
-        if mode == "dense":
-            np.testing.assert_array_equal(rewards, base_rewards)
-            continue
-        assert all(r == 0.0 for r in rewards[:-1])
-        assert rewards[-1] == pytest.approx(base_rewards[-1] if mode == "last" else sum(base_rewards), rel=1e-12)
+        for env in (gym.make(sparse_id, mode=mode, **kwargs), make_sparse_env(base_id, mode, **kwargs)):
+            rewards, dense, terminated, truncated = run_episode(env, seed=3)
+            assert (terminated, truncated) == base_end
+            np.testing.assert_array_equal(dense, base_rewards)
+            if mode == "dense":
+                np.testing.assert_array_equal(rewards, base_rewards)
+                continue
+            assert all(r == 0.0 for r in rewards[:-1])
+            assert rewards[-1] == pytest.approx(base_rewards[-1] if mode == "last" else sum(base_rewards), rel=1e-12)
+            assert rewards[-1] != 0.0
 
 
 @pytest.mark.parametrize("env_id", PACKAGE_IDS)
@@ -131,6 +133,34 @@ def test_sparse_ids_are_registered_with_the_base_env_settings() -> None:
         assert base_env_id(sparse_id) == base_id
         # Imagined rollouts of the sparse env end exactly when the base env's do.
         assert get_termination_fn(sparse_id) is get_termination_fn(base_id)
+
+
+@pytest.mark.parametrize("sparse_id", sorted(SPARSE_BASE_IDS))
+def test_sparse_reward_is_the_outermost_wrapper(sparse_id: str) -> None:
+    """gym.make puts SparseReward outside every time limit it applies, the registered one or max_episode_steps=,
+    and the spec it reports rebuilds the same stack with the same mode."""
+    base_limit = gym.spec(SPARSE_BASE_IDS[sparse_id]).max_episode_steps
+    for kwargs, limit in (({}, base_limit), ({"max_episode_steps": 5}, 5), ({"mode": "dense"}, base_limit)):
+        env = gym.make(sparse_id, **kwargs)
+        assert isinstance(env, SparseReward) and isinstance(env.env, gym.wrappers.TimeLimit)
+        assert env.env.spec is not None and env.env.spec.max_episode_steps == limit
+        assert env.mode == kwargs.get("mode", "last")
+        rebuilt = gym.make(env.spec)
+        assert isinstance(rebuilt, SparseReward) and rebuilt.mode == env.mode
+        assert rebuilt.get_wrapper_attr("_max_episode_steps") == limit
+    with pytest.raises(ValueError, match="mode='sum' is unknown"):
+        make_sparse_env(SPARSE_BASE_IDS[sparse_id], mode="sum")
+
+
+def test_a_truncated_sparse_hopper_pays_its_last_step() -> None:
+    """The case the wrapper used to miss: a time limit given to gym.make of the sparse id. Zero torques keep the
+    hopper up for 5 steps, so the episode is truncated, and its 5th step pays that step's dense reward."""
+    env = gym.make("SparseHopper-v5", max_episode_steps=5)
+    env.reset(seed=0)
+    steps = [env.step(np.zeros(3, dtype=np.float32)) for _ in range(5)]
+    assert [(s[2], s[3]) for s in steps] == [(False, False)] * 4 + [(False, True)]
+    assert [s[1] for s in steps[:4]] == [0.0] * 4
+    assert steps[-1][1] == steps[-1][4]["dense_reward"] > 0.0
 
 
 def test_dense_eval_helpers() -> None:

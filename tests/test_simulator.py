@@ -9,6 +9,7 @@ import mujoco
 import numpy as np
 import pytest
 import torch as th
+from gymnasium.envs.mujoco.hopper_v5 import HopperEnv
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 
@@ -214,36 +215,41 @@ def test_reacher_elbow_past_its_limit_is_flagged():
 
 
 @pytest.mark.parametrize("env_id", SPARSE_IDS)
-def test_sparse_ids_pay_the_dense_reward_only_on_terminating_steps(env_id):
-    env = gym.make(env_id)  # SparseReward(TimeLimit(...)) with mode="last"
+def test_sparse_ids_pay_the_dense_reward_only_on_the_last_step(env_id):
+    # Limits short enough for random actions to reach them, long enough for the two falling envs to fall first.
+    limit = {"SparseHopper-v5": 25, "SparseInvertedDoublePendulum-v5": 8, "SparseReacher-v5": 8}[env_id]
+    env = gym.make(env_id, max_episode_steps=limit)  # SparseReward(TimeLimit(...)) with mode="last"
     sim = SimulatorModel(env_id, env.action_space)
     dense_sim = SimulatorModel(env_id, env.action_space, sparse_mode="dense")
     env.reset(seed=0)
     rng = np.random.default_rng(0)
     low, high = env.action_space.low, env.action_space.high
-    states, actions, rewards, dense, terminated = [], [], [], [], []
-    for _ in range(60):
+    states, steps_left, actions, rewards, dense, ended = [], [], [], [], [], []
+    for _ in range(100):
         a = rng.uniform(low, high).astype(np.float32)
+        left = limit - env.get_wrapper_attr("_elapsed_steps")
         states.append(sim.state_from_mjdata([env.unwrapped.data])[0])
+        steps_left.append(sim.state_from_mjdata([env.unwrapped.data], [left])[0])
         _, reward, term, trunc, info = env.step(a)
         actions.append(a)
         rewards.append(reward)
         dense.append(info["dense_reward"])
-        terminated.append(term)
+        ended.append((term, trunc))
         if term or trunc:
             env.reset()
-    state, unit = th.stack(states), th.as_tensor(to_unit(env, np.array(actions, dtype=np.float64)))
-    out, out_dense = sim.step(state, unit), dense_sim.step(state, unit)
+    unit = th.as_tensor(to_unit(env, np.array(actions, dtype=np.float64)))
+    terminated, truncated = (np.array(x) for x in zip(*ended, strict=True))
+    assert truncated.any() and (terminated.any() or env_id == "SparseReacher-v5")  # both ends (the reacher never falls)
+    # Knowing the steps left (an env's state during learn), the model pays exactly what the wrapper paid.
+    out = sim.step(th.stack(steps_left), unit)
     assert np.array_equal(out.terminated.numpy(), terminated)
-    np.testing.assert_allclose(out_dense.reward.numpy(), dense, **TOL)
-    # Where the real episode ended by termination or went on, the model pays exactly what the wrapper paid;
-    # a truncation (Reacher's 50th step) is paid 0, since no observation tells the step count.
-    expected = np.where(terminated, dense, 0.0)
-    np.testing.assert_allclose(out.reward.numpy(), expected, **TOL)
-    ended = np.array(terminated)
-    np.testing.assert_allclose(np.array(rewards)[ended], expected[ended], **TOL)
-    if env_id != "SparseReacher-v5":
-        assert ended.any()  # random actions end these episodes within 60 steps
+    np.testing.assert_allclose(out.reward.numpy(), rewards, **TOL)
+    np.testing.assert_allclose(dense_sim.step(th.stack(steps_left), unit).reward.numpy(), dense, **TOL)
+    assert th.equal(out.state[:, -1], th.stack(steps_left)[:, -1] - 1)
+    # Not knowing them (a state from an observation), a truncating step is paid 0: nothing tells the step count.
+    out = sim.step(th.stack(states), unit)
+    np.testing.assert_allclose(out.reward.numpy(), np.where(terminated, dense, 0.0), **TOL)
+    np.testing.assert_allclose(dense_sim.step(th.stack(states), unit).reward.numpy(), dense, **TOL)
 
 
 def inverted_pendulum_obs(angle, angular_velocity):
@@ -396,3 +402,80 @@ def test_vsmbrl_reads_the_sparse_mode_from_the_env():
     obs = th.as_tensor(dense_env.reset())
     step = model.dynamics_model.step(model.dynamics_model.reset(obs), th.zeros(1, 1))
     assert not bool(step.terminated[0]) and float(step.reward[0]) > 0
+
+
+class SubclassedHopper(HopperEnv):
+    """A Hopper whose step might be anything: the model steps Gymnasium's own class."""
+
+
+def _frame_skip_changed_after_construction():
+    env = gym.make("Hopper-v5")
+    env.unwrapped.frame_skip = 2
+    return env
+
+
+@pytest.mark.parametrize(
+    "make, match",
+    [
+        (lambda: gym.wrappers.NormalizeObservation(gym.make("Hopper-v5")), "wrapped in NormalizeObservation"),
+        (lambda: gym.wrappers.TransformReward(gym.make("Hopper-v5"), lambda r: 2 * r), "wrapped in TransformReward"),
+        (lambda: gym.make("Hopper-v5", frame_skip=1), "built with frame_skip=1, the model with frame_skip=4"),
+        (lambda: gym.make("Hopper-v5", healthy_reward=100), "built with healthy_reward=100"),
+        (
+            lambda: gym.make("Hopper-v5", exclude_current_positions_from_observation=False),
+            "exclude_current_positions_from_observation=False",
+        ),
+        (_frame_skip_changed_after_construction, "the env has frame_skip=2, the model frame_skip=4"),
+        (lambda: gym.wrappers.TimeLimit(SubclassedHopper(), 1000), "the env is a SubclassedHopper"),
+        (lambda: gym.wrappers.TimeLimit(gym.make("SparseHopper-v5"), 5), "TimeLimit outside SparseReward"),
+    ],
+)
+def test_envs_the_model_does_not_copy_are_refused(make, match):
+    from sb3_vsmbrl import VSMBRL
+
+    env_id = "SparseHopper-v5" if "Sparse" in match else "Hopper-v5"
+    with pytest.raises(ValueError, match=match):
+        VSMBRL("MlpPolicy", make(), dynamics="simulator", env_id=env_id, policy_kwargs=dict(net_arch=[8]))
+
+
+def test_envs_the_model_copies_are_accepted_and_set_env_is_checked():
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack, VecMonitor, VecNormalize
+
+    from sb3_vsmbrl import VSMBRL
+    from sb3_vsmbrl.envs import SparseReward
+
+    def build(env, **kwargs):
+        return VSMBRL("MlpPolicy", env, dynamics="simulator", policy_kwargs=dict(net_arch=[8]), **kwargs)
+
+    # Neutral wrappers and arguments that only change resets or drawing.
+    build(gym.wrappers.RecordEpisodeStatistics(gym.make("Hopper-v5", render_mode="rgb_array", reset_noise_scale=0.2)))
+    build(VecMonitor(DummyVecEnv([lambda: gym.make("Hopper-v5")] * 2)))
+    build(gym.make("SparseHopper-v5", max_episode_steps=5))
+    build(make_vec_env("Hopper-v5", wrapper_class=SparseReward), env_id="SparseHopper-v5")
+    with pytest.raises(ValueError, match="VecFrameStack"):
+        build(VecFrameStack(make_vec_env("Hopper-v5"), 2))
+    # A sparse id planned for an env that pays dense rewards.
+    with pytest.raises(ValueError, match="the env pays the dense reward, the model sparse_mode='last'"):
+        build(gym.make("Hopper-v5"), env_id="SparseHopper-v5")
+    model = build("Hopper-v5")
+    env = model.env
+    with pytest.raises(ValueError, match="VecNormalize"):
+        model.set_env(VecNormalize(make_vec_env("Hopper-v5")))
+    with pytest.raises(ValueError, match="healthy_reward=3"):
+        model.set_env(gym.make("Hopper-v5", healthy_reward=3))
+    assert model.env is env
+    model.set_env(gym.make("Hopper-v5"))
+    assert model.env is not env
+
+
+def test_cassie_with_an_expert_is_refused():
+    from sb3_vsmbrl import VSMBRL
+    from sb3_vsmbrl.envs.cassie import CassieModelNotFoundError
+
+    try:
+        env = gym.make("CassieWalk-v0", expert=lambda obs: np.zeros(10))
+    except CassieModelNotFoundError:
+        pytest.skip("the Menagerie Cassie model is not available")
+    with pytest.raises(ValueError, match="built with expert=<function"):
+        VSMBRL("MlpPolicy", env, dynamics="simulator", policy_kwargs=dict(net_arch=[8]))
