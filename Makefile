@@ -11,7 +11,7 @@ PYTEST_ARGS ?=
 
 .PHONY: setup test demo lint bench bench-speed clean
 
-$(VENV)/.installed: setup.cfg pyproject.toml
+$(VENV)/.installed: setup.cfg pyproject.toml _sb3_vsmbrl_build.py
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install --quiet "$(TORCH)"
@@ -30,10 +30,13 @@ demo: setup
 bench: setup
 	$(PY) -m sb3_vsmbrl.benchmark learn --preset cpu
 
+# The two top-level modules: the zoo's start-up hook and the build step that installs it.
+TOP_MODULES := _sb3_vsmbrl_zoo_hook.py _sb3_vsmbrl_build.py
+
 lint: setup
-	$(VENV)/bin/ruff check sb3_vsmbrl tests _sb3_vsmbrl_zoo_hook.py
-	$(VENV)/bin/black --check -l 127 sb3_vsmbrl tests _sb3_vsmbrl_zoo_hook.py
-	$(VENV)/bin/mypy sb3_vsmbrl
+	$(VENV)/bin/ruff check sb3_vsmbrl tests $(TOP_MODULES)
+	$(VENV)/bin/black --check -l 127 sb3_vsmbrl tests $(TOP_MODULES)
+	$(VENV)/bin/mypy sb3_vsmbrl $(TOP_MODULES)
 
 clean:
 	rm -rf $(VENV) build dist *.egg-info demo_out

@@ -1,36 +1,39 @@
-"""Startup hook of sb3-vsmbrl, run by ``sb3_vsmbrl_zoo_hook.pth`` in site-packages at interpreter start.
+"""Start-up hook of sb3-vsmbrl: ``python -m rl_zoo3.train --algo vsmbrl ...`` (and ``rl_zoo3.enjoy``) work as is.
 
-It makes ``python -m rl_zoo3.train --algo vsmbrl ...`` (and ``rl_zoo3.enjoy``) work as is: rl_zoo3 has no plugin
-mechanism and builds its ``--algo`` choices before it would import anything of ours. At start-up the hook only
-puts one finder on ``sys.meta_path`` and imports nothing; the finder waits for ``rl_zoo3`` to be imported, lets
-it load normally, then calls :func:`sb3_vsmbrl.zoo.register` and removes itself. Set ``SB3_VSMBRL_NO_ZOO_HOOK=1``
-to switch it off.
+rl_zoo3 has no plugin mechanism and builds its ``--algo`` choices before it would import anything of ours. Two
+start-up files in site-packages (``_sb3_vsmbrl_build.py`` writes them) call :func:`install` at interpreter start:
+``sb3_vsmbrl_zoo_hook.start`` on Python >= 3.15 (PEP 829), ``sb3_vsmbrl_zoo_hook.pth`` before. It puts one finder
+first on ``sys.meta_path``; when ``rl_zoo3`` is first imported, the finder lets it load with its own loader, then
+calls :func:`sb3_vsmbrl.zoo.register` and steps aside.
+
+Every Python process in the environment runs this module, so it imports nothing (``os`` and ``sys`` are loaded
+before site-packages is processed; annotations are strings). ``SB3_VSMBRL_NO_ZOO_HOOK=1`` switches it off.
 """
-
-from __future__ import annotations
 
 import os
 import sys
-import warnings
-from collections.abc import Sequence
-from importlib.abc import Loader, MetaPathFinder
-from importlib.machinery import ModuleSpec
-from types import ModuleType
-from typing import Any
+
+TYPE_CHECKING = False
+if TYPE_CHECKING:
+    from collections.abc import Sequence
+    from importlib.abc import Loader
+    from importlib.machinery import ModuleSpec
+    from types import ModuleType
 
 TARGET = "rl_zoo3"
+DISABLE = "SB3_VSMBRL_NO_ZOO_HOOK"
 
 
-class _RegisterAfterLoad(Loader):
-    """Delegates to the real loader and registers VSMBRL once ``rl_zoo3/__init__`` has run."""
+class _RegisterAfterLoad:
+    """Loader that runs the real loader of ``rl_zoo3``, then registers VSMBRL with the zoo."""
 
-    def __init__(self, loader: Loader) -> None:
+    def __init__(self, loader: "Loader") -> None:
         self.loader = loader
 
-    def create_module(self, spec: ModuleSpec) -> ModuleType | None:
+    def create_module(self, spec: "ModuleSpec") -> "ModuleType | None":
         return self.loader.create_module(spec)
 
-    def exec_module(self, module: ModuleType) -> None:
+    def exec_module(self, module: "ModuleType") -> None:
         self.loader.exec_module(module)
         # Give the module its real loader back, so nothing downstream can tell it was hooked.
         module.__loader__ = self.loader
@@ -41,13 +44,20 @@ class _RegisterAfterLoad(Loader):
 
             sb3_vsmbrl.zoo.register()
         except Exception as error:  # the zoo must keep working for its own algorithms whatever happens here
-            warnings.warn(f"sb3_vsmbrl could not register with the RL Zoo ({error!r}); use `python -m sb3_vsmbrl.train`")
+            import warnings
+
+            warnings.warn(
+                f"sb3_vsmbrl could not register with the RL Zoo ({error!r}); use `python -m sb3_vsmbrl.train`",
+                stacklevel=2,
+            )
 
 
-class ZooHook(MetaPathFinder):
-    """Finds nothing itself; wraps the loader of ``rl_zoo3`` found by the other finders."""
+class ZooHook:
+    """``sys.meta_path`` finder that finds nothing itself: it wraps the loader that the other finders give ``rl_zoo3``."""
 
-    def find_spec(self, fullname: str, path: Sequence[str] | None = None, target: ModuleType | None = None) -> Any:
+    def find_spec(
+        self, fullname: str, path: "Sequence[str] | None" = None, target: "ModuleType | None" = None
+    ) -> "ModuleSpec | None":
         if fullname != TARGET:
             return None
         # One shot: from here on the import system runs exactly as without the hook.
@@ -63,8 +73,8 @@ class ZooHook(MetaPathFinder):
 
 
 def install() -> None:
-    """Called from the ``.pth`` file: put the finder first on ``sys.meta_path`` (once)."""
-    if os.environ.get("SB3_VSMBRL_NO_ZOO_HOOK") or TARGET in sys.modules:
+    """The start-up entry point: put the finder first on ``sys.meta_path`` (once; never after ``rl_zoo3`` is loaded)."""
+    if os.environ.get(DISABLE) or TARGET in sys.modules:
         return
     if not any(isinstance(finder, ZooHook) for finder in sys.meta_path):
         sys.meta_path.insert(0, ZooHook())

@@ -2,13 +2,15 @@
 
 rl_zoo3 has no plugin mechanism: it builds the ``--algo`` choices from ``rl_zoo3.utils.ALGOS`` when ``train()``
 runs, looks samplers up in ``rl_zoo3.hyperparams_opt.HYPERPARAMS_SAMPLER`` and reads the default YAML from inside
-its own package. :func:`register` adds VSMBRL to those tables in place and points the default YAML of the
-algorithms named in :data:`ZOO_CONFIGS` at the copies shipped in ``sb3_vsmbrl/hyperparams/``. It must run before
-the zoo parses its arguments; three ways do that:
+its own package. :func:`register` is the whole integration: it adds VSMBRL to those tables in place and makes a
+missing ``-conf`` mean the YAML shipped in ``sb3_vsmbrl/hyperparams/`` for the algorithms of :data:`ZOO_CONFIGS`
+(``vsmbrl`` only: ``--algo sac`` and every other zoo algorithm keep the zoo's own file). Every way in runs the same
+:func:`register`, so the rule holds for all of them:
 
-- the startup hook installed with the package (``_sb3_vsmbrl_zoo_hook``), which calls :func:`register` right after
-  ``rl_zoo3`` is imported, so ``python -m rl_zoo3.train --algo vsmbrl ...`` works as is;
-- ``python -m sb3_vsmbrl.train ...`` (the zoo's train with the same arguments);
+- the start-up hook installed with the package (``_sb3_vsmbrl_zoo_hook``), which calls :func:`register` right
+  after ``rl_zoo3`` is imported, so ``python -m rl_zoo3.train --algo vsmbrl ...`` works as is;
+- ``python -m sb3_vsmbrl.train ...`` or ``sb3-vsmbrl-train ...`` (the zoo's train, same arguments), and
+  ``sb3-vsmbrl-enjoy ...``, which need no hook;
 - ``python -m sb3_vsmbrl.zoo train|enjoy ...`` (the zoo's two scripts by name).
 """
 
@@ -24,9 +26,9 @@ from typing import Any
 
 HYPERPARAMS_DIR = Path(__file__).resolve().parent / "hyperparams"
 
-#: Zoo algorithm name -> the YAML it reads when ``-conf`` is not given. Only algorithms the zoo has no file for:
-#: the zoo's own ``sac.yml`` stays the default of ``--algo sac`` (ours is one ``-conf`` away, and the default of
-#: ``python -m sb3_vsmbrl.train --algo sac``).
+#: Zoo algorithm name -> the packaged YAML it reads when ``-conf`` is not given. Only algorithms the zoo has no file
+#: for: installing this package never changes what the zoo's own algorithms read, so the zoo's ``sac.yml`` stays the
+#: default of ``--algo sac`` and the baseline's ``sac.yml`` is one ``-conf`` away (:func:`hyperparams_path`).
 ZOO_CONFIGS: dict[str, str] = {"vsmbrl": "vsmbrl.yml"}
 
 #: Values the ``-optimize`` sampler tries (see :func:`sample_vsmbrl_params`).
@@ -125,24 +127,48 @@ def register() -> None:
         manager.__init__ = _default_config(manager.__init__)  # type: ignore[method-assign]
 
 
-#: ``python -m sb3_vsmbrl.zoo SCRIPT``: the zoo's scripts by name (its own CLI module also loads the plotting
-#: scripts, which need seaborn).
+#: The zoo's scripts by name (its own CLI module, ``rl_zoo3.cli``, also loads the plotting scripts).
 SCRIPTS = {"train": "rl_zoo3.train", "enjoy": "rl_zoo3.enjoy"}
+USAGE = "usage: python -m sb3_vsmbrl.zoo {train,enjoy} [zoo arguments] | hyperparams {vsmbrl,sac}"
+
+
+def run_script(script: str, argv: list[str] | None = None) -> None:
+    """Run one of the zoo's scripts (``"train"`` or ``"enjoy"``) with VSMBRL registered.
+
+    :param script: a key of :data:`SCRIPTS`
+    :param argv: the script's arguments, without the program name; defaults to ``sys.argv[1:]``
+    """
+    argv = sys.argv[1:] if argv is None else argv
+    register()
+    module = importlib.import_module(SCRIPTS[script])
+    # The zoo's scripts parse sys.argv themselves.
+    sys.argv = [sys.argv[0], *argv]
+    getattr(module, script)()
+
+
+def train(argv: list[str] | None = None) -> None:
+    """``sb3-vsmbrl-train ARGS``: ``rl_zoo3.train`` with VSMBRL registered (see :func:`run_script`)."""
+    run_script("train", argv)
+
+
+def enjoy(argv: list[str] | None = None) -> None:
+    """``sb3-vsmbrl-enjoy ARGS``: ``rl_zoo3.enjoy`` with VSMBRL registered (see :func:`run_script`)."""
+    run_script("enjoy", argv)
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``python -m sb3_vsmbrl.zoo train|enjoy ARGS``: run one of the zoo's scripts with VSMBRL registered.
+    """``python -m sb3_vsmbrl.zoo train|enjoy ARGS`` runs that zoo script; ``hyperparams ALGO`` prints a YAML's path.
 
-    :param argv: ``[SCRIPT, *ARGS]``; defaults to ``sys.argv[1:]``
+    :param argv: ``[COMMAND, *ARGS]``; defaults to ``sys.argv[1:]``
     """
     argv = sys.argv[1:] if argv is None else argv
-    if not argv or argv[0] not in SCRIPTS:
-        raise SystemExit(f"usage: python -m sb3_vsmbrl.zoo {{{','.join(SCRIPTS)}}} [zoo arguments]")
-    register()
-    module = importlib.import_module(SCRIPTS[argv[0]])
-    # The zoo's scripts parse sys.argv themselves.
-    sys.argv = [f"{sys.argv[0]} {argv[0]}", *argv[1:]]
-    getattr(module, argv[0])()
+    if argv[:1] == ["hyperparams"] and len(argv) == 2:
+        print(hyperparams_path(argv[1]))
+    elif argv[:1] and argv[0] in SCRIPTS:
+        sys.argv[0] = f"{sys.argv[0]} {argv[0]}"  # the zoo's usage line then names the command
+        run_script(argv[0], argv[1:])
+    else:
+        raise SystemExit(USAGE)
 
 
 if __name__ == "__main__":

@@ -1,35 +1,48 @@
-"""RL Zoo integration: the YAML files, the registration, and the zoo's own command lines run in subprocesses.
+"""RL Zoo integration: the YAML files, the registration, the start-up hook, the zoo's command lines and the installs.
 
-The subprocess runs use tiny budgets and networks, but every one of them gets past ``learning_starts`` and
-``model_learning_starts``, so SAC's updates, the model fit and the planner all run.
+The zoo's scripts and our wrappers run in this process with ``sys.argv`` patched; only the literal
+``python -m rl_zoo3.train --algo vsmbrl`` runs in a fresh interpreter, since that is what the start-up hook is for.
+Every run uses tiny budgets and networks, but gets past ``learning_starts`` and ``model_learning_starts``, so SAC's
+updates, the model fit and the planner all run.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
+import importlib.metadata
+import importlib.util
 import inspect
 import os
+import pkgutil
 import shutil
 import site
 import subprocess
 import sys
 import sysconfig
+import tarfile
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import optuna
 import pytest
+import rl_zoo3.exp_manager
+import rl_zoo3.hyperparams_opt
+import rl_zoo3.utils
 import yaml
 from stable_baselines3 import SAC
 
 import _sb3_vsmbrl_zoo_hook
+import sb3_vsmbrl.train
+import sb3_vsmbrl.zoo as zoo
 from sb3_vsmbrl import VSMBRL
-from sb3_vsmbrl._build import PTH_FILE, PTH_LINE
+from sb3_vsmbrl.benchmark.__main__ import main as benchmark_main
 from sb3_vsmbrl.dynamics.ensemble import EnsembleDynamics
-from sb3_vsmbrl.train import zoo_argv
 from sb3_vsmbrl.zoo import convert_vsmbrl_params, hyperparams_path, register, sample_vsmbrl_params
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -52,8 +65,20 @@ VSMBRL_TINY = [
 ]
 
 
+def _build_module() -> ModuleType:
+    """The build step (``_sb3_vsmbrl_build.py``): at the top of the source tree, in no wheel, so loaded by path."""
+    spec = importlib.util.spec_from_file_location("_sb3_vsmbrl_build", ROOT / "_sb3_vsmbrl_build.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+STARTUP_FILES: dict[str, str] = _build_module().STARTUP_FILES
+
+
 def load_yaml(algo: str) -> dict[str, dict[str, Any]]:
-    with open(ROOT / "hyperparams" / f"{algo}.yml") as file:
+    with open(hyperparams_path(algo)) as file:
         return yaml.safe_load(file)
 
 
@@ -70,12 +95,51 @@ def run(*args: str, cwd: Path, hook: bool = True, python: str = sys.executable, 
     return output
 
 
+def zoo_script(name: str) -> Callable[[list[str]], None]:
+    """The zoo's ``train`` or ``enjoy`` script as a function of its arguments (the script parses ``sys.argv``)."""
+
+    def main(argv: list[str]) -> None:
+        sys.argv = [f"rl_zoo3.{name}", *argv]
+        getattr(importlib.import_module(f"rl_zoo3.{name}"), name)()
+
+    return main
+
+
+ZOO_TRAIN, ZOO_ENJOY = zoo_script("train"), zoo_script("enjoy")
+
+
+@pytest.fixture
+def in_process(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> Callable[..., str]:
+    """``in_process(main, *argv, cwd=dir)``: call ``main(argv)`` in ``dir``, return what it printed.
+
+    ``sys.argv`` and the working directory are restored after the test.
+    """
+
+    def call(main: Callable[[list[str]], None], *argv: str, cwd: Path) -> str:
+        monkeypatch.chdir(cwd)
+        monkeypatch.setattr(sys, "argv", ["zoo", *argv])
+        capsys.readouterr()
+        main(list(argv))
+        captured = capsys.readouterr()
+        return captured.out + captured.err
+
+    return call
+
+
+def unregister(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Put the zoo as it is without the hook: no ``vsmbrl`` in its tables, ``ExperimentManager`` unpatched."""
+    register()
+    for table in (
+        rl_zoo3.utils.ALGOS,
+        rl_zoo3.hyperparams_opt.HYPERPARAMS_SAMPLER,
+        rl_zoo3.hyperparams_opt.HYPERPARAMS_CONVERTER,
+    ):
+        monkeypatch.delitem(table, "vsmbrl")
+    manager = rl_zoo3.exp_manager.ExperimentManager
+    monkeypatch.setattr(manager, "__init__", manager.__init__.__wrapped__)  # type: ignore[attr-defined]
+
+
 # ---------------------------------------------------------------- YAML
-@pytest.mark.parametrize("algo", sorted(ALGOS))
-def test_packaged_yaml_is_the_top_level_yaml(algo: str) -> None:
-    assert hyperparams_path(algo).read_bytes() == (ROOT / "hyperparams" / f"{algo}.yml").read_bytes()
-
-
 def test_both_files_have_the_same_ids_and_budgets() -> None:
     vsmbrl, sac = load_yaml("vsmbrl"), load_yaml("sac")
     assert vsmbrl.keys() == sac.keys()
@@ -120,9 +184,8 @@ def test_every_entry_makes_and_builds(algo: str, env_id: str) -> None:
     env.close()
 
 
-# ---------------------------------------------------------------- registration
+# ---------------------------------------------------------------- registration and the one rule for the default YAML
 def test_register() -> None:
-    import rl_zoo3
     from rl_zoo3.exp_manager import ExperimentManager
     from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
 
@@ -138,8 +201,9 @@ def test_register() -> None:
 
     assert config("vsmbrl") == str(hyperparams_path("vsmbrl"))
     assert config("vsmbrl", config="mine.yml") == "mine.yml"
-    # The zoo's own algorithms keep the zoo's own files.
+    # The zoo's own algorithms keep the zoo's own files, sac included: the baseline's YAML is one -conf away.
     assert config("sac") == str(Path(rl_zoo3.__file__).parent / "hyperparams" / "sac.yml")
+    assert config("sac", config=str(hyperparams_path("sac"))) == str(hyperparams_path("sac"))
 
 
 def test_sampler_and_converter() -> None:
@@ -154,33 +218,53 @@ def test_sampler_and_converter() -> None:
         # What the zoo rebuilds from a stored study (--storage --trial-id) is what the trial ran with.
         assert convert_vsmbrl_params(trial.params) == params
         study.tell(trial, 0.0)
-    VSMBRL("MlpPolicy", "Pendulum-v1", buffer_size=100, imagined_buffer_size=100, **params)
+    VSMBRL("MlpPolicy", "Pendulum-v1", buffer_size=100, imagined_buffer_size=300, **params)
 
 
-def test_wrapper_arguments() -> None:
-    vsmbrl_yml, sac_yml = str(hyperparams_path("vsmbrl")), str(hyperparams_path("sac"))
-    assert zoo_argv(["--algo", "vsmbrl", "--env", "Hopper-v5"])[-2:] == ["--conf-file", vsmbrl_yml]
-    assert zoo_argv(["--algo=sac"])[-2:] == ["--conf-file", sac_yml]
-    for given in (["-conf", "x.yml"], ["--conf-file", "x.yml"], ["--conf-file=x.yml"]):
-        assert zoo_argv(["--algo", "sac", *given]) == ["--algo", "sac", *given]
-    assert zoo_argv(["--algo", "ppo"]) == ["--algo", "ppo"]
+def test_command_lines(capsys: pytest.CaptureFixture[str]) -> None:
+    """The console scripts are the wrappers; ``python -m sb3_vsmbrl.zoo hyperparams ALGO`` prints the YAML for -conf."""
+    dist = importlib.metadata.distribution("sb3-vsmbrl")
+    scripts = {ep.name: ep.load() for ep in dist.entry_points if ep.group == "console_scripts"}
+    assert scripts == {"sb3-vsmbrl-train": zoo.train, "sb3-vsmbrl-enjoy": zoo.enjoy, "sb3-vsmbrl-benchmark": benchmark_main}
+    assert sb3_vsmbrl.train.main is zoo.train
+    zoo.main(["hyperparams", "sac"])
+    assert capsys.readouterr().out == f"{hyperparams_path('sac')}\n"
+    with pytest.raises(SystemExit, match=r"usage: python -m sb3_vsmbrl\.zoo"):
+        zoo.main(["plots"])
+    with pytest.raises(FileNotFoundError, match="'ppo'"):
+        zoo.main(["hyperparams", "ppo"])
 
 
-def test_startup_hook_is_installed_and_lazy(tmp_path: Path) -> None:
-    hooks = [Path(d, PTH_FILE) for d in (*site.getsitepackages(), site.getusersitepackages()) if Path(d, PTH_FILE).is_file()]
-    assert hooks, f"{PTH_FILE} is not in site-packages: reinstall the package (pip install -e '.[zoo]')"
-    assert hooks[0].read_text() == PTH_LINE
+# ---------------------------------------------------------------- the start-up hook
+def test_startup_hook_is_installed_and_costs_nothing(tmp_path: Path) -> None:
+    """Both start-up files sit in site-packages; at start-up the hook adds one finder and imports nothing."""
+    site_dirs = (*site.getsitepackages(), site.getusersitepackages())
+    for name, content in STARTUP_FILES.items():
+        files = [Path(d, name) for d in site_dirs if Path(d, name).is_file()]
+        assert files, f"{name} is not in site-packages: reinstall the package (pip install -e '.[zoo]')"
+        assert files[0].read_text() == content
+    # PEP 829: the .start file of the same name as the .pth file, one pkg.mod:callable entry point (Python >= 3.15).
+    (pth, pth_line), (start, start_line) = STARTUP_FILES.items()
+    assert Path(pth).stem == Path(start).stem and pth_line.startswith("import ")
+    assert pkgutil.resolve_name(start_line.strip()) is _sb3_vsmbrl_zoo_hook.install
+    # The module imports nothing that start-up has not loaded already (site loads os and sys before .pth files).
+    hook_dir = str(Path(_sb3_vsmbrl_zoo_hook.__file__).parent)
+    probe = f"import os, sys; before = set(sys.modules); sys.path.append({hook_dir!r}); import _sb3_vsmbrl_zoo_hook as h; "
+    probe += "h.install(); print(*sorted(set(sys.modules) - before))"
+    assert run("-S", "-c", probe, cwd=tmp_path).split() == ["_sb3_vsmbrl_zoo_hook"]
+    # A real start-up: the finder waits at the head of sys.meta_path, nothing heavy is loaded; the opt-out works.
     probe = "import sys; print(sorted({'torch', 'sb3_vsmbrl', 'rl_zoo3'} & set(sys.modules)), type(sys.meta_path[0]).__name__)"
-    # Start-up imports nothing heavy; the finder waits at the head of sys.meta_path.
     assert run("-c", probe, cwd=tmp_path).split() == ["[]", "ZooHook"]
     assert "ZooHook" not in run("-c", probe, cwd=tmp_path, hook=False)
-    assert _sb3_vsmbrl_zoo_hook.TARGET == "rl_zoo3"
 
 
 # ---------------------------------------------------------------- the zoo's command lines
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """``python -m rl_zoo3.train --algo vsmbrl --env Pendulum-v1 -n 300`` with tiny settings; its working dir."""
+    """The literal ``python -m rl_zoo3.train --algo vsmbrl --env Pendulum-v1 -n 300`` (tiny settings); its directory.
+
+    The one zoo run in a fresh interpreter: only there does ``--algo vsmbrl`` depend on the start-up hook alone.
+    """
     cwd = tmp_path_factory.mktemp("zoo")
     out = run(
         "-m",
@@ -203,73 +287,28 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return cwd
 
 
-def test_enjoy(trained: Path) -> None:
-    out = run(
-        "-m",
-        "rl_zoo3.enjoy",
-        "--algo",
-        "vsmbrl",
-        "--env",
-        "Pendulum-v1",
-        "-f",
-        "logs/",
-        "-n",
-        "300",
-        "--no-render",
-        cwd=trained,
-    )
+def test_enjoy(trained: Path, in_process: Callable[..., str]) -> None:
+    args = ["--algo", "vsmbrl", "--env", "Pendulum-v1", "-f", "logs/", "--exp-id", "1", "-n", "300", "--no-render"]
+    out = in_process(ZOO_ENJOY, *args, cwd=trained)
     assert "Episode Length 200" in out and "Mean reward" in out
 
 
-def test_continue_training(trained: Path) -> None:
-    agent = "logs/vsmbrl/Pendulum-v1_1/Pendulum-v1.zip"
-    out = run(
-        "-m",
-        "rl_zoo3.train",
-        "--algo",
-        "vsmbrl",
-        "--env",
-        "Pendulum-v1",
-        "-n",
-        "100",
-        "-i",
-        agent,
-        "--seed",
-        "1",
-        "-params",
-        *VSMBRL_TINY,
-        cwd=trained,
-    )
+def test_continue_training(trained: Path, tmp_path: Path, in_process: Callable[..., str]) -> None:
+    agent = str(trained / "logs/vsmbrl/Pendulum-v1_1/Pendulum-v1.zip")
+    args = ["--algo", "vsmbrl", "--env", "Pendulum-v1", "-n", "100", "-i", agent, "--seed", "1", "-params", *VSMBRL_TINY]
+    out = in_process(ZOO_TRAIN, *args, cwd=tmp_path)
     assert "Loading pretrained agent" in out
     # The loaded on-board model is trained already, so it plans from the first step.
     assert "planning with N=3, H=2" in out
-    continued = VSMBRL.load(trained / "logs/vsmbrl/Pendulum-v1_2/Pendulum-v1.zip")
+    continued = VSMBRL.load(tmp_path / "logs/vsmbrl/Pendulum-v1_1/Pendulum-v1.zip")
     assert continued.dynamics_model is not None and continued.dynamics_model.ready()
 
 
-def test_eval_freq_on_the_dense_reward(tmp_path: Path) -> None:
+def test_eval_freq_on_the_dense_reward(tmp_path: Path, in_process: Callable[..., str]) -> None:
     """Train on SparseReacher-v5, evaluate on its dense reward: one --eval-env-kwargs away."""
-    out = run(
-        "-m",
-        "rl_zoo3.train",
-        "--algo",
-        "vsmbrl",
-        "--env",
-        "SparseReacher-v5",
-        "-n",
-        "150",
-        "--seed",
-        "0",
-        "--eval-freq",
-        "50",
-        "--eval-episodes",
-        "1",
-        "--eval-env-kwargs",
-        "mode:'dense'",
-        "-params",
-        *VSMBRL_TINY,
-        cwd=tmp_path,
-    )
+    args = ["--algo", "vsmbrl", "--env", "SparseReacher-v5", "-n", "150", "--seed", "0", "--eval-freq", "50"]
+    args += ["--eval-episodes", "1", "--eval-env-kwargs", "mode:'dense'", "-params", *VSMBRL_TINY]
+    out = in_process(ZOO_TRAIN, *args, cwd=tmp_path)
     assert "eval_env_kwargs={'mode': 'dense'}" in out
     run_dir = tmp_path / "logs/vsmbrl/SparseReacher-v5_1"
     evaluations = np.load(run_dir / "evaluations.npz")
@@ -280,98 +319,43 @@ def test_eval_freq_on_the_dense_reward(tmp_path: Path) -> None:
     assert evaluations["results"].max() < train_returns.min() - 1.0
 
 
-def test_optimize(tmp_path: Path) -> None:
-    out = run(
-        "-m",
-        "rl_zoo3.train",
-        "--algo",
-        "vsmbrl",
-        "--env",
-        "Pendulum-v1",
-        "-n",
-        "150",
-        "--seed",
-        "0",
-        "-optimize",
-        "--n-trials",
-        "2",
-        "--n-evaluations",
-        "1",
-        "--eval-episodes",
-        "1",
-        "--no-optim-plots",
-        "--sampler",
-        "random",
-        "--pruner",
-        "none",
-        "-params",
-        *VSMBRL_TINY,
-        cwd=tmp_path,
-    )
+def test_optimize(tmp_path: Path, in_process: Callable[..., str], monkeypatch: pytest.MonkeyPatch) -> None:
+    # The sampled model sizes replace -params' dynamics_kwargs: tiny ones keep the two trials' model fits short.
+    monkeypatch.setattr(zoo, "MODEL_SIZES", dict.fromkeys(zoo.MODEL_SIZES, (32, 2)))
+    args = ["--algo", "vsmbrl", "--env", "Pendulum-v1", "-n", "150", "--seed", "0", "-optimize", "--n-trials", "2"]
+    args += ["--n-evaluations", "1", "--eval-episodes", "1", "--no-optim-plots", "--sampler", "random", "--pruner", "none"]
+    out = in_process(ZOO_TRAIN, *args, "-params", *VSMBRL_TINY, cwd=tmp_path)
     assert "Number of finished trials:  2" in out
     (report,) = (tmp_path / "logs/vsmbrl").glob("report_Pendulum-v1_*.csv")
     columns = report.read_text().splitlines()[0].split(",")
     assert {"params_n_trajectories", "params_horizon", "params_scoring", "params_model_size"} <= set(columns)
 
 
-def test_wrapper_without_the_hook(trained: Path, tmp_path: Path) -> None:
-    """``python -m sb3_vsmbrl.train`` and ``python -m sb3_vsmbrl.zoo enjoy`` need no startup hook."""
-    out = run("-m", "rl_zoo3.train", "--algo", "vsmbrl", "--env", "Pendulum-v1", cwd=tmp_path, hook=False, check=False)
-    assert "invalid choice: 'vsmbrl'" in out  # what the hook is for
-    out = run(
-        "-m",
-        "sb3_vsmbrl.train",
-        "--algo",
-        "vsmbrl",
-        "--env",
-        "Pendulum-v1",
-        "-n",
-        "150",
-        "--seed",
-        "0",
-        "-params",
-        *VSMBRL_TINY,
-        cwd=tmp_path,
-        hook=False,
-    )
+def test_wrappers_need_no_hook(
+    trained: Path,
+    tmp_path: Path,
+    in_process: Callable[..., str],
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """Without registration the zoo rejects ``--algo vsmbrl``; ``sb3-vsmbrl-train`` and ``-enjoy`` register first."""
+    unregister(monkeypatch)
+    with pytest.raises(SystemExit):
+        in_process(ZOO_TRAIN, "--algo", "vsmbrl", "--env", "Pendulum-v1", cwd=tmp_path)
+    assert "invalid choice: 'vsmbrl'" in capsys.readouterr().err  # what the hook is for
+    args = ["--algo", "vsmbrl", "--env", "Pendulum-v1", "-n", "150", "--seed", "0", "-params", *VSMBRL_TINY]
+    out = in_process(sb3_vsmbrl.train.main, *args, cwd=tmp_path)
     assert f"Loading hyperparameters from: {hyperparams_path('vsmbrl')}" in out and "planning with N=3" in out
-    out = run(
-        "-m",
-        "sb3_vsmbrl.zoo",
-        "enjoy",
-        "--algo",
-        "vsmbrl",
-        "--env",
-        "Pendulum-v1",
-        "-f",
-        str(trained / "logs"),
-        "--exp-id",
-        "1",
-        "-n",
-        "200",
-        "--no-render",
-        cwd=tmp_path,
-        hook=False,
-    )
+    unregister(monkeypatch)
+    args = ["--algo", "vsmbrl", "--env", "Pendulum-v1", "-f", str(trained / "logs"), "--exp-id", "1", "-n", "200"]
+    out = in_process(zoo.enjoy, *args, "--no-render", cwd=tmp_path)
     assert "Episode Length 200" in out
 
 
-def test_wrapper_sac_baseline(tmp_path: Path) -> None:
-    out = run(
-        "-m",
-        "sb3_vsmbrl.train",
-        "--algo",
-        "sac",
-        "--env",
-        "SparseReacher-v5",
-        "-n",
-        "100",
-        "--seed",
-        "0",
-        "-params",
-        *SAC_TINY,
-        cwd=tmp_path,
-    )
+def test_sac_baseline(tmp_path: Path, in_process: Callable[..., str]) -> None:
+    """The paper's model-free baseline: ``--algo sac`` with the packaged sac.yml, here through the wrapper."""
+    args = ["--algo", "sac", "--env", "SparseReacher-v5", "-n", "100", "--seed", "0", "-conf", str(hyperparams_path("sac"))]
+    out = in_process(sb3_vsmbrl.train.main, *args, "-params", *SAC_TINY, cwd=tmp_path)
     assert f"Loading hyperparameters from: {hyperparams_path('sac')}" in out
     assert (tmp_path / "logs/sac/SparseReacher-v5_1/SparseReacher-v5.zip").is_file()
 
@@ -385,24 +369,33 @@ def copy_source(tmp_path: Path) -> Path:
     return source
 
 
-def test_regular_install(tmp_path: Path) -> None:
-    """``pip install .`` (a wheel) puts the hook at the top of site-packages, and the literal zoo command sees it."""
+def test_sdist_wheel_and_regular_install(tmp_path: Path) -> None:
+    """The sdist carries what its tests and its build need; the wheel built from it carries the hook and the data
+    (and no build step), and in a fresh venv the literal zoo command sees the hook."""
     source = copy_source(tmp_path)
-    run(
-        "-m",
-        "pip",
-        "wheel",
-        "--no-deps",
-        "--no-build-isolation",
-        "-q",
-        "-w",
-        str(tmp_path / "dist"),
-        str(source),
-        cwd=tmp_path,
-    )
-    (wheel,) = (tmp_path / "dist").glob("sb3_vsmbrl-*.whl")
-    names = zipfile.ZipFile(wheel).namelist()
-    assert {PTH_FILE, "_sb3_vsmbrl_zoo_hook.py", "sb3_vsmbrl/hyperparams/vsmbrl.yml"} <= set(names)
+    # package_data takes every YAML of the benchmark folder (a file a later change adds included).
+    (source / "sb3_vsmbrl/benchmark/_probe.yml").write_text("probe: 1\n")
+    dist = tmp_path / "dist"
+    run("-c", f"from setuptools import build_meta; build_meta.build_sdist(r'{dist}')", cwd=source)
+    (sdist,) = dist.glob("sb3_vsmbrl-*.tar.gz")
+    with tarfile.open(sdist) as archive:
+        # The "data" filter where this Python has it (3.10.12, 3.11.4 and later).
+        archive.extractall(tmp_path, **({"filter": "data"} if hasattr(tarfile, "data_filter") else {}))
+        names = {name.split("/", 1)[1] for name in archive.getnames() if "/" in name}
+    assert {"tests/conftest.py", "tests/test_zoo.py", "_sb3_vsmbrl_build.py", "MANIFEST.in", "CITATION.cff"} <= names
+    assert {"sb3_vsmbrl/hyperparams/vsmbrl.yml", "docs/rl_zoo.md"} <= names
+    unpacked = tmp_path / sdist.name.removesuffix(".tar.gz")
+    run("-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(dist), str(unpacked), cwd=tmp_path)
+    (wheel,) = dist.glob("sb3_vsmbrl-*.whl")
+    names = set(zipfile.ZipFile(wheel).namelist())
+    assert {
+        *STARTUP_FILES,
+        "_sb3_vsmbrl_zoo_hook.py",
+        "sb3_vsmbrl/hyperparams/vsmbrl.yml",
+        "sb3_vsmbrl/hyperparams/sac.yml",
+    } <= names
+    assert "sb3_vsmbrl/benchmark/_probe.yml" in names
+    assert not {name for name in names if "_build" in name or name.startswith("tests/")}
     # A fresh venv with only this wheel installed; the dependencies come from the current env as a plain path
     # entry, so none of the current env's .pth files (and so neither its sb3_vsmbrl nor its hook) are active.
     venv = tmp_path / "venv"
@@ -412,6 +405,7 @@ def test_regular_install(tmp_path: Path) -> None:
     venv_site = Path(
         run("-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])", cwd=tmp_path, python=python).strip()
     )
+    assert {name: (venv_site / name).read_text() for name in STARTUP_FILES} == STARTUP_FILES
     (venv_site / "_deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
     probe = (
         "import rl_zoo3, sb3_vsmbrl, argparse; from rl_zoo3.exp_manager import ExperimentManager as M; "
@@ -429,8 +423,9 @@ def test_editable_install_ships_the_hook(tmp_path: Path) -> None:
     run("-c", f"from setuptools import build_meta; build_meta.build_editable(r'{tmp_path / 'dist'}')", cwd=source)
     (wheel,) = (tmp_path / "dist").glob("sb3_vsmbrl-*.whl")
     with zipfile.ZipFile(wheel) as archive:
-        assert archive.read(PTH_FILE).decode() == PTH_LINE
+        assert {name: archive.read(name).decode() for name in STARTUP_FILES} == STARTUP_FILES
         finder = next(name for name in archive.namelist() if name.endswith("_finder.py"))
         assert "'_sb3_vsmbrl_zoo_hook'" in archive.read(finder).decode()
+        (editable_pth,) = (name for name in archive.namelist() if name.startswith("__editable__") and name.endswith(".pth"))
     # site runs .pth files in name order: the editable finder, which makes the hook importable, comes first.
-    assert sorted([PTH_FILE, "__editable__.sb3_vsmbrl-0.1.0.pth"])[-1] == PTH_FILE
+    assert sorted([*STARTUP_FILES, editable_pth])[0] == editable_pth

@@ -1,8 +1,8 @@
-# Model-free SAC baseline for side-by-side runs with hyperparams/vsmbrl.yml: the same env ids, budgets and SAC
-# settings, without the planner or the on-board model. `python -m sb3_vsmbrl.train --algo sac --env ENV_ID` reads
-# this file; with the zoo's own script pass `-conf` (the zoo's bundled sac.yml has none of the v5 or sparse ids):
-#   python -m rl_zoo3.train --algo sac --env Hopper-v5 \
-#     -conf "$(python -c 'import sb3_vsmbrl.zoo as z; print(z.hyperparams_path("sac"))')"
+# Model-free SAC baseline for side-by-side runs with vsmbrl.yml beside it: the same env ids, budgets and SAC
+# settings, without the planner or the on-board model. `--algo sac` reads the zoo's own sac.yml unless `-conf` names
+# another file (the zoo's has Pendulum-v1 of these ids and runs the others with its `default` entry), so pass this one:
+#   python -m rl_zoo3.train --algo sac --env Hopper-v5 -conf sb3_vsmbrl/hyperparams/sac.yml      # in a checkout
+#   python -m rl_zoo3.train --algo sac --env Hopper-v5 -conf "$(python -m sb3_vsmbrl.zoo hyperparams sac)"
 #
 # Sparse ids: add `--eval-env-kwargs mode:"'dense'"` to evaluate on the dense reward, as the paper does.
 
