@@ -167,10 +167,9 @@ def test_aggregates_are_the_closed_form_values(tmp_path):
     paper.write_text(
         "source: test\nentries:\n  SparseInvertedDoublePendulum-v5:\n    value_sum: {mean: 9000, std: 12.5, steps: 1000000}\n"
     )
-    _, entries = report.load_paper_results(paper)
-    table = "\n".join(report.markdown_table(list(by_method.values()), "final", entries))
-    assert "| 200.0 ± 141.4 | 9000.0 ± 12.5 @ 1M |" in table
-    assert "| 30.0 ± 14.1 | n/a (not found) |" in table  # SAC and its missing paper entry
+    table = "\n".join(report.markdown_table(list(by_method.values()), "final", report.load_paper_results(paper)))
+    assert f"| {SMOKE.envs[0].env_id} | 100 | 1M | 2 | 30.0 ± 14.1 | n/a (not found) |" in table  # SAC: no paper entry
+    assert "| 200.0 ± 141.4 | 9000.0 ± 12.5 |" in table
     assert table.count("not run") == 2  # reward_sum and reward_value were not in this sweep
     # Runs logged without the actor-alone column aggregate to n/a there, not to a number.
     policy_table = "\n".join(report.markdown_table([sac, vs], "policy", None))
@@ -179,16 +178,31 @@ def test_aggregates_are_the_closed_form_values(tmp_path):
     assert png.stat().st_size > 10_000
 
 
+def _our_cells(table):
+    """The numbers of a table.md's rows, without the paper's columns and the orders (exact ties now read "=")."""
+    rows, keep = [], None
+    for line in table.splitlines():
+        if line.startswith("| Env |"):
+            cells = line.strip("|").split("|")
+            keep = [i for i, c in enumerate(cells) if "paper" not in c and "order" not in c]
+        if line.startswith("| ") and keep is not None:
+            cells = line.strip("|").split("|")
+            rows.append([cells[i].strip() for i in keep])
+    return rows
+
+
 def test_the_committed_cpu_sweep_rebuilds_its_table(tmp_path):
     # docs/benchmarks.md quotes the d4a2adb sweep from the logs committed beside it: every run of the cpu preset must
-    # be there with settings that still match the preset, and aggregating them must give the committed table.
+    # be there, and aggregating them must give the committed summary and the committed table's numbers (the table
+    # has had the paper's columns since, and marks exact ties in the orders).
     committed = Path(__file__).resolve().parents[1] / "docs" / "benchmarks" / "cpu-d4a2adb"
     shutil.copytree(committed / "runs", tmp_path / "runs")
     specs = plan_runs(PRESETS["cpu"])
     report.aggregate(tmp_path, specs)
     assert [s for s in specs if not learn.is_done(tmp_path / s.relpath, s)] == []
-    assert (tmp_path / "table.md").read_text() == (committed / "table.md").read_text()
     assert (tmp_path / "summary.csv").read_text() == (committed / "summary.csv").read_text()
+    rebuilt, before = _our_cells((tmp_path / "table.md").read_text()), _our_cells((committed / "table.md").read_text())
+    assert len(rebuilt) == len(before) == 3 * 2 * (1 + 5) and rebuilt == before
 
 
 def test_variants_are_methods_of_their_own():
@@ -275,10 +289,10 @@ def test_variants_on_the_command_line_list_and_aggregate(tmp_path, capsys):
         _curve("value_sum-ensemble", 0, [0, 100, 100]),
         _curve("value_sum-ensemble+d1off", 0, [0, 50, 60]),
     ]
-    table = "\n".join(report.markdown_table(report.summarize(curves), "final", {}))
+    table = "\n".join(report.markdown_table(report.summarize(curves), "final", report.PaperResults(None, None, {})))
     env_id = SMOKE.envs[0].env_id
-    assert f"| {env_id} | 100 | 1 | 20.0 | n/a (not found) | not run |" in table
-    assert f"| {env_id} +d1off | 100 | 1 | - | - | not run | - | not run | - | 60.0 | - | - |" in table
+    assert f"| {env_id} | 100 | n/a | 1 | 20.0 | n/a (not found) | not run |" in table
+    assert f"| {env_id} +d1off | 100 | - | 1 | - | - | not run | - | not run | - | 60.0 | - | - | - |" in table
     png = report.plot_curves(curves, env_id, tmp_path / "c.png")
     assert png.stat().st_size > 10_000
 
@@ -426,3 +440,68 @@ def test_a_corrupt_run_is_unfinished_listed_as_todo_skipped_and_redone(tmp_path,
     monkeypatch.setattr(learn, "_finish", lambda *args: None)
     run_sweep([spec, other], out, report=lambda _: None)
     assert ran == [spec]
+
+
+def test_the_paper_table_ships_with_the_package_and_fills_the_paper_columns(tmp_path, capsys):
+    paper = report.load_paper_results(report.PAPER_TABLE)
+    assert paper.model == "simulator" and paper.source.startswith("Raisi et al., arXiv 2209.08169, Table I")
+    # Nine envs of Table I, each with its three scorings (Sum-Val, Sum-R-Val, Sum-R) and no SAC row.
+    assert len(paper.entries) == 9 and all(set(cells) == set(learn.SCORINGS) for cells in paper.entries.values())
+    assert paper.entries["Hopper-v5"]["value_sum"] == {"mean": 3427, "std": 59, "steps": 1_000_000}
+    shared = Path(__file__).resolve().parents[2] / "shared" / "paper" / "table1.yml"
+    if shared.is_file():  # the copy holds the same numbers as the project's record of the paper
+        assert report.load_paper_results(shared).entries == paper.entries
+    # setup.cfg ships it in the wheel.
+    import configparser
+    import fnmatch
+
+    config = configparser.ConfigParser()
+    config.read(Path(__file__).resolve().parents[1] / "setup.cfg")
+    patterns = [g.strip() for g in config["options.package_data"]["sb3_vsmbrl"].split(",")]
+    assert any(fnmatch.fnmatch("benchmark/paper_table1.yml", g) for g in patterns), patterns
+
+    # The default of --paper-results: a sweep's table has the paper's numbers beside ours, its budgets beside ours.
+    out = tmp_path / "sweep"
+    env_id = SMOKE.envs[0].env_id  # SparseInvertedDoublePendulum-v5: in Table I
+    specs = [make_spec(SMOKE, SMOKE.envs[0], m, 0) for m in ("sac", "value_sum-simulator", "value_sum-ensemble")]
+    for spec in specs:
+        _finished_run(out, spec)
+    argv = ["--preset", "smoke", "--seeds", "0", "--methods", "sac,value_sum-simulator,value_sum-ensemble", "--out", str(out)]
+    assert learn.main([*argv, "--aggregate-only"]) == 0
+    table = (out / "table.md").read_text()
+    assert "Paper numbers: Raisi et al., arXiv 2209.08169, Table I" in table
+    assert "**Our budgets are up to 6250x smaller than the paper's**" in table  # 160 steps against 1M
+    # Beside the simulator's columns, the paper's numbers as they are; beside the ensemble's, marked with its model.
+    simulator_row = (
+        f"| {env_id} | 160 | 1M | 1 | 1.5 | n/a (not found) | not run | 69.0 ± 11.2 | not run | 62.0 ± 10.9 | 1.5 |"
+    )
+    assert f"{simulator_row} 325.0 ± 39.0 | - | value_sum > reward_sum > reward_value |" in table
+    assert "| 1.5 | 325.0 ± 39.0 (simulator) | - | value_sum > reward_sum > reward_value |" in table
+    assert learn.main([*argv, "--aggregate-only", "--paper-results", "none"]) == 0
+    table = (out / "table.md").read_text()
+    assert "(paper)" not in table and "No paper numbers" in table
+
+
+def test_paper_entries_of_a_full_method_name_and_of_several_budgets(tmp_path):
+    paper = tmp_path / "paper.yml"
+    paper.write_text(
+        "source: test\nmodel: simulator\nentries:\n  SparseInvertedDoublePendulum-v5:\n"
+        "    value_sum-ensemble: {mean: 50, steps: 200000}\n    value_sum: {mean: 60, std: 1, steps: 1000000}\n"
+        "    reward_sum: {mean: 70, std: 2, steps: 500000}\n"
+    )
+    summaries = report.summarize([_curve("value_sum-ensemble", 0, [0, 1, 2]), _curve("value_sum-simulator", 0, [0, 1, 3])])
+    table = "\n".join(report.markdown_table(summaries, "final", report.load_paper_results(paper)))
+    ensemble, simulator = (line for line in table.splitlines() if line.startswith("| Sparse"))
+    # The ensemble's own entry wins over the scoring's, unmarked; the scoring's entry is marked with the paper's model.
+    assert ensemble.endswith(
+        "| 200k/500k | 1 | not run | n/a (not found) | not run | 70.0 ± 2.0 @ 500k (simulator) | "
+        "not run | n/a (not found) | 2.0 | 50.0 @ 200k | - | reward_sum > value_sum |"
+    )
+    assert simulator.endswith(
+        "| 500k/1M | 1 | not run | n/a (not found) | not run | 70.0 ± 2.0 @ 500k | "
+        "not run | n/a (not found) | 3.0 | 60.0 ± 1.0 @ 1M | - | reward_sum > value_sum |"
+    )
+    bad = tmp_path / "bad.yml"
+    bad.write_text("model: oracle\nentries: {}\n")
+    with pytest.raises(ValueError, match="model 'oracle'"):
+        report.load_paper_results(bad)

@@ -858,7 +858,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="concurrent runs (default: CPU count)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run (default: 1)")
     parser.add_argument("--ray-address", help='run the jobs on Ray: "auto", "ray://HOST:10001", or "local"')
-    parser.add_argument("--paper-results", help="YAML of the paper's numbers for the table (see docs/benchmarks.md)")
+    parser.add_argument(
+        "--paper-results",
+        help="YAML of the paper's numbers for the table (see docs/benchmarks.md); default: the paper's Table I shipped "
+        "with the package (sb3_vsmbrl/benchmark/paper_table1.yml); 'none' leaves the paper columns out",
+    )
     parser.add_argument("--aggregate-only", action="store_true", help="only aggregate the finished runs under --out")
     parser.add_argument("--no-aggregate", action="store_true", help="run, but do not aggregate")
     parser.add_argument("--list", action="store_true", help="print the runs (finished or not) and exit")
@@ -936,11 +940,12 @@ def main(argv: list[str] | None = None) -> int:
         elapsed = time.perf_counter() - start
         print(f"sweep: {len(status['finished'])} finished, {len(status['failed'])} failed in {elapsed:.0f} s")
     if not args.no_aggregate:
-        from sb3_vsmbrl.benchmark.report import aggregate
+        from sb3_vsmbrl.benchmark.report import PAPER_TABLE, aggregate
 
+        paper = None if args.paper_results == "none" else args.paper_results or PAPER_TABLE
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            written = aggregate(out, specs, paper_results=args.paper_results)
+            written = aggregate(out, specs, paper_results=paper)
         for warning in caught:  # a run left out: one line each, without the source line a warning prints
             print(f"warning: {warning.message}", file=sys.stderr)
         for path in written:

@@ -8,21 +8,26 @@ Per (env, method), over seeds:
   early as well as learning well.
 
 Both are reported as mean ± sample standard deviation (ddof=1) over seeds. The table has the layout of the paper's
-Table I, one env per row and one method per column, with a "paper" column beside each of ours. The paper's numbers
-come from a YAML file (``--paper-results``) with this layout::
+Table I, one env per row and one method per column, with a "paper" column beside each of ours and the budgets of both
+(ours are much smaller than the paper's on the cpu preset: the table says by how much). The paper's numbers come from
+a YAML file (``--paper-results``, by default the paper's Table I shipped as :data:`PAPER_TABLE`) with this layout::
 
     source: Raisi et al., arXiv 2209.08169, Table I
+    model: simulator          # optional: the on-board model of the numbers
     entries:
       Hopper-v5:
         value_sum: {mean: 3000.0, std: 100.0, steps: 1000000}
 
-keyed by env id and method (``sac``, a scoring, or a full method name such as ``value_sum-simulator``). Without a
-file, or for an entry the file lacks, the paper cell reads "n/a (not found)": no number is ever made up.
+keyed by env id and method (``sac``, a scoring, or a full method name such as ``value_sum-simulator``). A scoring's
+entry stands beside that scoring with every on-board model; when ``model`` is given, it is marked with that model
+beside another's. For an entry the file lacks, the paper cell reads "n/a (not found)": no number is ever made up.
 """
 
 from __future__ import annotations
 
 import csv
+import importlib.util
+import itertools
 import math
 import warnings
 from collections.abc import Iterable, Sequence
@@ -44,6 +49,9 @@ from sb3_vsmbrl.benchmark.learn import (
     split_variant,
 )
 
+#: The paper's Table I (Sum-Val, Sum-R-Val, Sum-R: value_sum, reward_value, reward_sum; exact simulator), the
+#: default of ``--paper-results``.
+PAPER_TABLE = Path(__file__).with_name("paper_table1.yml")
 #: Column order of the table: the baseline, then the scorings from the paper's baselines to its proposal.
 TABLE_SCORINGS = ("reward_sum", "reward_value", "value_sum")
 NOT_FOUND = "n/a (not found)"
@@ -151,18 +159,38 @@ def summarize(curves: Sequence[Curve]) -> list[Summary]:
     return summaries
 
 
-def load_paper_results(path: str | Path | None) -> tuple[str | None, dict[str, dict[str, dict[str, float]]]]:
-    """``(source, entries)`` of a paper-results YAML (module docstring); ``(None, {})`` without a file."""
+@dataclass(frozen=True)
+class PaperResults:
+    """A paper-results YAML (module docstring).
+
+    :param source: where the numbers come from, quoted above the table
+    :param model: the on-board model they were measured with, or None when the file does not say
+    :param entries: ``{env_id: {method or scoring: {"mean", "std", "steps"}}}``
+    """
+
+    source: str | None
+    model: str | None
+    entries: dict[str, dict[str, dict[str, float]]]
+
+
+def load_paper_results(path: str | Path | None) -> PaperResults | None:
+    """The paper's numbers from a YAML file (module docstring); None without a file.
+
+    :raises ValueError: for an entry without ``mean`` and ``steps``, or an unknown ``model``
+    """
     if path is None:
-        return None, {}
+        return None
     with open(path) as file:
         data = yaml.safe_load(file) or {}
-    entries = data.get("entries", {})
+    entries = data.get("entries") or {}
     for env_id, methods in entries.items():
         for method, cell in methods.items():
-            if not {"mean", "steps"} <= set(cell):
+            if not isinstance(cell, dict) or not {"mean", "steps"} <= set(cell):
                 raise ValueError(f"{path}: entry {env_id}/{method} needs at least 'mean' and 'steps', got {cell}")
-    return data.get("source"), entries
+    model = data.get("model")
+    if model is not None and model not in DYNAMICS:
+        raise ValueError(f"{path}: model {model!r} is not one of {list(DYNAMICS)}")
+    return PaperResults(source=data.get("source"), model=model, entries=entries)
 
 
 def _fmt(mean: float, std: float) -> str:
@@ -182,18 +210,39 @@ def _steps(steps: float) -> str:
     return str(steps)
 
 
-def _paper_cell(entries: dict[str, dict[str, dict[str, float]]], env_id: str, method: str, scoring: str) -> str:
-    cells = entries.get(env_id, {})
-    cell = cells.get(method) or cells.get(scoring)
-    if cell is None:
+def _paper_cells(paper: PaperResults, env_id: str, dynamics: str) -> dict[str, tuple[dict[str, float], bool]]:
+    """The paper's entries for the columns of one table row: ``{"sac" or scoring: (entry, of another model)}``."""
+    cells = paper.entries.get(env_id, {})
+    found = {}
+    for key in ("sac", *TABLE_SCORINGS):
+        method = key if key == "sac" else f"{key}-{dynamics}"
+        if method in cells:
+            found[key] = (cells[method], False)
+        elif key in cells:
+            found[key] = (cells[key], key != "sac" and paper.model is not None and paper.model != dynamics)
+    return found
+
+
+def _paper_cell(found: dict[str, tuple[dict[str, float], bool]], key: str, paper: PaperResults, with_steps: bool) -> str:
+    if key not in found:
         return NOT_FOUND
+    cell, other_model = found[key]
     std = float(cell["std"]) if cell.get("std") is not None else math.nan
-    return f"{_fmt(float(cell['mean']), std)} @ {_steps(cell['steps'])}"
+    text = _fmt(float(cell["mean"]), std)
+    if with_steps:  # the row's budgets differ between the paper's columns: each cell says its own
+        text += f" @ {_steps(cell['steps'])}"
+    return f"{text} ({paper.model})" if other_model else text
 
 
-def _ordering(row: dict[str, Summary], attribute: str) -> str:
-    present = [(getattr(row[s], attribute), s) for s in SCORINGS if s in row and not math.isnan(getattr(row[s], attribute))]
-    return " > ".join(name for _, name in sorted(present, reverse=True)) if len(present) > 1 else "-"
+def _ordering(values: dict[str, float]) -> str:
+    """``{scoring: value}`` -> "value_sum > reward_value = reward_sum", NaNs left out; "-" for fewer than two."""
+    present = sorted(((values[s], s) for s in SCORINGS if s in values and not math.isnan(values[s])), key=lambda p: -p[0])
+    if len(present) < 2:
+        return "-"
+    text = present[0][1]
+    for (before, _), (value, name) in itertools.pairwise(present):
+        text += f" {'=' if value == before else '>'} {name}"
+    return text
 
 
 def _variants(methods: Iterable[str], dynamics: str) -> list[str | None]:
@@ -202,17 +251,16 @@ def _variants(methods: Iterable[str], dynamics: str) -> list[str | None]:
     return [None, *dict.fromkeys(n for n in names if n is not None)]
 
 
-def markdown_table(
-    summaries: Sequence[Summary], attribute: str, paper: dict[str, dict[str, dict[str, float]]] | None
-) -> list[str]:
+def markdown_table(summaries: Sequence[Summary], attribute: str, paper: PaperResults | None) -> list[str]:
     """One markdown table per on-board model: env rows, method columns, "paper" beside each when ``paper`` is given.
 
-    A variant of the methods (``value_sum-ensemble+d1off``) has a row of its own under its env's, ``ENV +d1off``;
-    SAC has no variants and the paper none of our variants, so those cells read "-".
+    With ``paper``, a *Steps (paper)* column stands beside *Steps (ours)*. A variant of the methods
+    (``value_sum-ensemble+d1off``) has a row of its own under its env's, ``ENV +d1off``; SAC has no variants and the
+    paper none of our variants, so those cells read "-".
 
     :param summaries: the aggregates
     :param attribute: "final", "auc" or "policy" (the final return of the actor alone)
-    :param paper: the paper's entries, or None for a table without paper columns
+    :param paper: the paper's numbers, or None for a table without paper columns
     """
     lines: list[str] = []
     by_env: dict[str, dict[str, Summary]] = {}
@@ -221,7 +269,7 @@ def markdown_table(
     for dynamics in DYNAMICS:
         if not any(m != "sac" and parse_method(m)[2] == dynamics for row in by_env.values() for m in row):
             continue
-        header = ["Env", "Steps (ours)", "Seeds", "SAC"]
+        header = ["Env", "Steps (ours)", *(["Steps (paper)"] if paper is not None else []), "Seeds", "SAC"]
         if paper is not None:
             header.append("SAC (paper)")
         for scoring in TABLE_SCORINGS:
@@ -229,9 +277,13 @@ def markdown_table(
             if paper is not None:
                 header.append(f"{scoring} (paper)")
         header.append("Our order of the scorings")
+        if paper is not None:
+            header.append("The paper's order")
         lines += [f"On-board model: **{dynamics}**", "", "| " + " | ".join(header) + " |"]
         lines.append("|" + "|".join(["---"] * len(header)) + "|")
         for env_id, row in by_env.items():
+            found = _paper_cells(paper, env_id, dynamics) if paper is not None else {}
+            paper_steps = sorted({int(cell["steps"]) for cell, _ in found.values()})
             for variant in _variants(row, dynamics):
                 suffix = "" if variant is None else VARIANT_SEP + variant
                 methods = [f"{s}-{dynamics}{suffix}" for s in TABLE_SCORINGS]
@@ -239,23 +291,43 @@ def markdown_table(
                 if not cells:
                     continue
                 seeds = sorted({s.n_seeds for s in cells})
-                label = env_id if variant is None else f"{env_id} {VARIANT_SEP}{variant}"
-                values = [label, _steps(max(s.steps for s in cells)), "/".join(map(str, seeds))]
-                for method, scoring in (("sac", "sac"), *((f"{s}-{dynamics}{suffix}", s) for s in TABLE_SCORINGS)):
-                    summary = row.get(method)
-                    if variant is not None and method == "sac":
+                values = [
+                    env_id if variant is None else f"{env_id} {VARIANT_SEP}{variant}",
+                    _steps(max(s.steps for s in cells)),
+                ]
+                if paper is not None:
+                    values.append("-" if variant is not None else "/".join(map(_steps, paper_steps)) or "n/a")
+                values.append("/".join(map(str, seeds)))
+                for key in ("sac", *TABLE_SCORINGS):
+                    summary = row.get("sac" if key == "sac" else f"{key}-{dynamics}{suffix}")
+                    if variant is not None and key == "sac":
                         values.append("-")
                     elif summary is None:
                         values.append("not run")
                     else:
                         values.append(_fmt(getattr(summary, f"{attribute}_mean"), getattr(summary, f"{attribute}_std")))
                     if paper is not None:
-                        values.append(_paper_cell(paper, env_id, method, scoring) if variant is None else "-")
-                by_scoring = {parse_method(m)[1] or "": s for m, s in row.items() if m in methods}
-                values.append(_ordering(by_scoring, f"{attribute}_mean"))
+                        values.append("-" if variant is not None else _paper_cell(found, key, paper, len(paper_steps) > 1))
+                by_scoring = {
+                    parse_method(m)[1] or "": getattr(s, f"{attribute}_mean") for m, s in row.items() if m in methods
+                }
+                values.append(_ordering(by_scoring))
+                if paper is not None:
+                    theirs = {key: float(cell["mean"]) for key, (cell, _) in found.items() if key != "sac"}
+                    values.append("-" if variant is not None else _ordering(theirs))
                 lines.append("| " + " | ".join(values) + " |")
         lines.append("")
     return lines
+
+
+def budget_ratio(summaries: Sequence[Summary], paper: PaperResults) -> float:
+    """How many times the paper's largest budget exceeds ours, at most, over the envs that both have (0 for none)."""
+    ratios = [
+        max(float(cell["steps"]) for cell in paper.entries[s.env_id].values()) / s.steps
+        for s in summaries
+        if paper.entries.get(s.env_id) and s.steps > 0
+    ]
+    return max(ratios, default=0.0)
 
 
 def plot_curves(curves: Sequence[Curve], env_id: str, path: Path) -> Path:
@@ -300,12 +372,32 @@ def plot_curves(curves: Sequence[Curve], env_id: str, path: Path) -> Path:
     return path
 
 
-def aggregate(out_dir: str | Path, specs: Sequence[RunSpec], paper_results: str | Path | None = None) -> list[Path]:
+def _paper_lines(summaries: Sequence[Summary], paper: PaperResults | None) -> list[str]:
+    """What the table says about the paper's numbers: where they come from, their model, their budgets."""
+    if paper is None:
+        return ["No paper numbers in this table (--paper-results none)."]
+    lines = [f"Paper numbers: {paper.source or 'source not given'}, at the budget in *Steps (paper)*."]
+    if paper.model is not None:
+        lines.append(
+            f"They were measured with the {paper.model} on-board model; beside another model's columns they are "
+            f"marked ({paper.model})."
+        )
+    ratio = budget_ratio(summaries, paper)
+    if ratio > 1.5:
+        lines.append(
+            f"**Our budgets are up to {ratio:.0f}x smaller than the paper's**: our returns are those of a far shorter "
+            "training, so compare the order of the scorings rather than the values."
+        )
+    return lines
+
+
+def aggregate(out_dir: str | Path, specs: Sequence[RunSpec], paper_results: str | Path | None = PAPER_TABLE) -> list[Path]:
     """Aggregate the finished runs among ``specs`` under ``out_dir``; runs not finished yet are listed as missing.
 
     :param out_dir: the sweep's folder
     :param specs: the sweep's runs
-    :param paper_results: YAML of the paper's numbers (module docstring), or None
+    :param paper_results: YAML of the paper's numbers (module docstring), by default the paper's Table I; None for
+        a table without paper columns
     :return: the files written
     """
     out = Path(out_dir)
@@ -330,15 +422,14 @@ def aggregate(out_dir: str | Path, specs: Sequence[RunSpec], paper_results: str 
         writer.writerows([getattr(s, name) for name in SUMMARY_FIELDS] for s in summaries)
     written.append(summary_path)
 
-    source, entries = load_paper_results(paper_results)
+    paper = load_paper_results(paper_results)
     lines = [
         "### Final evaluation return (mean ± std over seeds)",
         "",
-        "Deterministic policy, dense reward, at the end of each run; ours at the budget in *Steps (ours)*, the paper's "
-        "at the budget after its @.",
-        f"Paper numbers: {source or NOT_FOUND + ' — see docs/benchmarks.md'}.",
+        "Deterministic policy, dense reward, at the end of each run, at the budget in *Steps (ours)*.",
+        *_paper_lines(summaries, paper),
         "",
-        *markdown_table(summaries, "final", entries),
+        *markdown_table(summaries, "final", paper),
         "### Area under the learning curve (mean evaluation return over training, mean ± std over seeds)",
         "",
         *markdown_table(summaries, "auc", None),
@@ -367,6 +458,9 @@ def aggregate(out_dir: str | Path, specs: Sequence[RunSpec], paper_results: str 
     table_path.write_text("\n".join(lines))
     written.append(table_path)
 
+    if curves and importlib.util.find_spec("matplotlib") is None:
+        warnings.warn("matplotlib is not installed: no curves (pip install 'sb3-vsmbrl[plots]')", stacklevel=2)
+        return written
     for env_id in dict.fromkeys(c.spec.env_id for c in curves):
         written.append(plot_curves(curves, env_id, out / f"curves_{env_id}.png"))
     return written
