@@ -134,3 +134,8 @@ def test_load_keeps_the_planner_schedule(tiny, tmp_path):
     assert resumed._last_model_fit == straight._last_model_fit == 96
     assert resumed.plan_stats == straight.plan_stats and resumed._first_model_fit == straight._first_model_fit
     assert th.equal(resumed._train_generator.get_state(), straight._train_generator.get_state())
+
+
+def test_the_simulator_on_an_env_it_cannot_copy_names_the_env_first():
+    with pytest.raises(ValueError, match=r"Pendulum-v1.*no exact simulator copy"):
+        VSMBRL("MlpPolicy", "Pendulum-v1", dynamics="simulator", dynamics_kwargs=dict(n_members=7))

@@ -358,7 +358,9 @@ class VSMBRL(SAC):
         self._first_model_fit: int | None = getattr(self, "_first_model_fit", None)
         self._announced_ready: bool | None = None
         self._warned_fallback = False
-        self.plan_stats: dict[str, int] = getattr(self, "plan_stats", {"calls": 0, "invalid_candidates": 0, "fallbacks": 0})
+        stats = {"calls": 0, "invalid_candidates": 0, "fallbacks": 0, "deterministic_plans": 0, "mean_overridden": 0}
+        # (a zip saved before a counter existed gets it at 0)
+        self.plan_stats: dict[str, int] = {**stats, **getattr(self, "plan_stats", {})}
         self._fast_nets: tuple[Any, ...] | None = None
 
     def _fuse_adam(self) -> None:
@@ -409,6 +411,14 @@ class VSMBRL(SAC):
             raise ValueError("dynamics='simulator' rebuilds MuJoCo states from raw observations: do not use VecNormalize")
         if self.env_id is None:
             raise ValueError("dynamics='simulator' needs env_id: pass env as a registered id string or env_id=")
+        from sb3_vsmbrl.dynamics.simulator import _find_decoder, registered_env_ids
+
+        # Before the settings: with an env it cannot copy, dynamics_kwargs meant for the ensemble are not the problem.
+        if _find_decoder(self.env_id) is None:
+            raise ValueError(
+                f"dynamics='simulator': env_id={self.env_id!r} has no exact simulator copy; supported ids: "
+                f"{registered_env_ids()} (use dynamics='ensemble' for other envs)"
+            )
         _check_kwargs(SimulatorModel, self.dynamics_kwargs, fixed=("env_id", "action_space", "device"))
         kwargs = dict(self.dynamics_kwargs)
         env_mode = _sparse_mode_of(self.env)
@@ -561,7 +571,7 @@ class VSMBRL(SAC):
             if self._collecting:
                 self._store_imagined(plan)
         elapsed = time.perf_counter() - start
-        self._count(plan)
+        self._count(plan, deterministic)
         if self._collecting:
             self._announce(True)
             self._log_plan(plan, elapsed)
@@ -580,8 +590,12 @@ class VSMBRL(SAC):
         flat = [x.reshape(ok.shape[0], -1)[ok] for x in (r.obs, r.actions, r.next_obs, r.rewards, r.terminated)]
         self.imagined_buffer.add(flat[0], flat[1], flat[2], flat[3].squeeze(1), flat[4].squeeze(1))
 
-    def _count(self, plan: Plan) -> None:
+    def _count(self, plan: Plan, deterministic: bool) -> None:
         self.plan_stats["calls"] += 1
+        if deterministic:
+            # How often the planner overrides the policy's own (mean) action, candidate 0 of a deterministic plan.
+            self.plan_stats["deterministic_plans"] += int(plan.best.shape[0])
+            self.plan_stats["mean_overridden"] += int((plan.best != 0).sum())
         self.plan_stats["invalid_candidates"] += int((~plan.valid).sum())
         fallbacks = int(plan.fallback.sum())
         self.plan_stats["fallbacks"] += fallbacks
