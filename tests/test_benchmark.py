@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -192,17 +193,33 @@ def _our_cells(table):
 
 
 def test_the_committed_cpu_sweep_rebuilds_its_table(tmp_path):
-    # docs/benchmarks.md quotes the d4a2adb sweep from the logs committed beside it: every run of the cpu preset must
-    # be there, and aggregating them must give the committed summary and the committed table's numbers (the table
-    # has had the paper's columns since, and marks exact ties in the orders).
+    # docs/benchmarks.md quotes the d4a2adb sweep from the logs committed beside it. The runs are rebuilt with the
+    # settings their own done.json records, so that today's presets, YAML and defaults may change: all 70 runs of the
+    # 2-seed table must be there, and aggregating them must give the committed summary byte for byte and the committed
+    # tables' numbers (the table has had the paper's columns since, and marks exact ties in the orders).
     committed = Path(__file__).resolve().parents[1] / "docs" / "benchmarks" / "cpu-d4a2adb"
     shutil.copytree(committed / "runs", tmp_path / "runs")
-    specs = plan_runs(PRESETS["cpu"])
-    report.aggregate(tmp_path, specs)
-    assert [s for s in specs if not learn.is_done(tmp_path / s.relpath, s)] == []
+    summary = _rows(committed / "summary.csv")
+    envs = list(dict.fromkeys(r["env_id"] for r in summary))
+    recorded = learn.recorded_specs(tmp_path, envs)
+    two_seeds = [s for s in recorded if s.seed in (0, 1)]
+    assert {(s.env_id, s.method, s.seed) for s in two_seeds} == {
+        (r["env_id"], r["method"], seed) for r in summary for seed in (0, 1)
+    } and len(two_seeds) == 5 * 7 * 2
+    assert all(learn.is_done(tmp_path / s.relpath, s) for s in recorded)  # every recorded fingerprint still matches
+    report.aggregate(tmp_path, two_seeds)
     assert (tmp_path / "summary.csv").read_text() == (committed / "summary.csv").read_text()
     rebuilt, before = _our_cells((tmp_path / "table.md").read_text()), _our_cells((committed / "table.md").read_text())
     assert len(rebuilt) == len(before) == 3 * 2 * (1 + 5) and rebuilt == before
+    # The third seed's table: the two double pendulums, SAC and the simulator, seeds 0-2.
+    three = tmp_path / "three"
+    shutil.copytree(committed / "runs", three / "runs")
+    pendulums = ("InvertedDoublePendulum-v5", "SparseInvertedDoublePendulum-v5")
+    specs = [s for s in recorded if s.env_id in pendulums and (s.method == "sac" or s.method.endswith("-simulator"))]
+    assert len(specs) == 2 * 4 * 3
+    report.aggregate(three, specs)
+    rebuilt = _our_cells((three / "table.md").read_text())
+    assert rebuilt == _our_cells((committed / "table_double_pendulums_simulator_3_seeds.md").read_text()) and rebuilt
 
 
 def test_variants_are_methods_of_their_own():
@@ -386,7 +403,7 @@ def _finished_run(out, spec):
     """A run folder as a finished run leaves it, written directly (no training)."""
     steps = range(0, spec.n_timesteps + 1, spec.eval_freq)
     rows = [dict.fromkeys(learn.EVAL_FIELDS, 1.5) | {"timesteps": t} for t in steps]
-    learn.write_run(out / spec.relpath, rows, {"fingerprint": spec.fingerprint(), "spec": {}, "wall_time_s": 2.0})
+    learn.write_run(out / spec.relpath, rows, {"fingerprint": spec.fingerprint(), "spec": asdict(spec), "wall_time_s": 2.0})
 
 
 def _edit_csv(run_dir, edit):
@@ -505,3 +522,38 @@ def test_paper_entries_of_a_full_method_name_and_of_several_budgets(tmp_path):
     bad.write_text("model: oracle\nentries: {}\n")
     with pytest.raises(ValueError, match="model 'oracle'"):
         report.load_paper_results(bad)
+
+
+def test_recorded_runs_aggregate_with_their_own_settings(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    variants = {"d1off": {"imagined_updates_per_step": 0}}
+    methods = ("value_sum-ensemble+d1off", "sac", "value_sum-ensemble")
+    specs = [make_spec(SMOKE, SMOKE.envs[0], m, seed, variants=variants) for seed in (1, 0) for m in methods]
+    # One run of other settings than today's: --recorded takes it as it was run.
+    specs.append(make_spec(SMOKE, SMOKE.envs[0], "reward_sum-simulator", 0, n_timesteps=240))
+    for spec in specs:
+        _finished_run(out, spec)
+    (out / "runs" / "Bogus-v0" / "sac" / "seed0").mkdir(parents=True)
+    (out / "runs" / "Bogus-v0" / "sac" / "seed0" / "done.json").write_text("[]")
+    with pytest.warns(UserWarning, match="Bogus-v0.*no settings"):
+        recorded = learn.recorded_specs(out)
+    assert [(s.method, s.seed) for s in recorded] == [
+        ("sac", 0),
+        ("value_sum-ensemble", 0),
+        ("value_sum-ensemble+d1off", 0),
+        ("reward_sum-simulator", 0),
+        ("sac", 1),
+        ("value_sum-ensemble", 1),
+        ("value_sum-ensemble+d1off", 1),
+    ]
+    assert learn.main(["--preset", "smoke", "--out", str(out), "--recorded", "--list", "--seeds", "0"]) == 0
+    listed = capsys.readouterr().out.strip().splitlines()
+    assert len(listed) == 4 and all(line.startswith("done") for line in listed) and "240 steps" in listed[-1]
+    assert learn.main(["--preset", "smoke", "--out", str(out), "--recorded", "--aggregate-only", "--no-sac"]) == 0
+    assert [(r["method"], r["steps"]) for r in _rows(out / "summary.csv")] == [
+        ("value_sum-ensemble", "160"),
+        ("value_sum-ensemble+d1off", "160"),
+        ("reward_sum-simulator", "240"),
+    ]
+    with pytest.raises(SystemExit, match="--recorded goes with --aggregate-only or --list"):
+        learn.main(["--preset", "smoke", "--out", str(out), "--recorded"])

@@ -408,6 +408,35 @@ def plan_runs(
     ]
 
 
+def recorded_specs(out_dir: str | Path, env_order: Sequence[str] = ()) -> list[RunSpec]:
+    """The runs under ``out_dir/runs`` with the settings their own ``done.json`` records, whatever today's presets,
+    YAML and defaults say: what ``--recorded`` aggregates. A ``done.json`` that holds no settings is skipped with a
+    warning; the rest are checked as usual when aggregated (:func:`load_run`).
+
+    :param out_dir: a sweep's folder
+    :param env_order: env ids in the order wanted (a preset's); the others follow in alphabetical order
+    :return: the runs env by env, then seed by seed, every method of a seed in :data:`METHODS` order (a variant after
+        its method), as :func:`plan_runs` orders them
+    """
+    specs = []
+    for path in sorted(Path(out_dir).glob("runs/*/*/seed*/done.json")):
+        try:
+            done = json.loads(path.read_text())
+            spec = RunSpec(**done["spec"])
+            parse_method(spec.method)
+        except (OSError, ValueError, TypeError, KeyError) as error:
+            warnings.warn(f"{path}: no settings to read ({error!r}); left out", stacklevel=2)
+            continue
+        specs.append(spec)
+    envs = {env_id: i for i, env_id in enumerate(dict.fromkeys([*env_order, *sorted(s.env_id for s in specs)]))}
+
+    def method_key(method: str) -> tuple[int, str]:
+        base, variant = split_variant(method)
+        return METHODS.index(base), variant or ""
+
+    return sorted(specs, key=lambda s: (envs[s.env_id], s.seed, method_key(s.method)))
+
+
 # ---------------------------------------------------------------------------------------------------- one run
 def _write_csv(path: Path, rows: Iterable[dict[str, float]]) -> None:
     tmp = path.with_suffix(".csv.tmp")
@@ -866,6 +895,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--aggregate-only", action="store_true", help="only aggregate the finished runs under --out")
     parser.add_argument("--no-aggregate", action="store_true", help="run, but do not aggregate")
     parser.add_argument("--list", action="store_true", help="print the runs (finished or not) and exit")
+    parser.add_argument(
+        "--recorded",
+        action="store_true",
+        help="with --aggregate-only or --list: the runs found under --out, with the settings their done.json records "
+        "(--envs, --methods, --seeds filter them), instead of today's preset, YAML and defaults",
+    )
     return parser
 
 
@@ -890,6 +925,34 @@ def select_methods(args: argparse.Namespace, variants: Iterable[str] = ()) -> li
     return list(dict.fromkeys(kept))
 
 
+@contextmanager
+def _warnings_to_stderr() -> Iterator[None]:
+    """Warnings (a run left out) as one line each, without the source line Python prints with a warning."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            yield
+        finally:
+            for warning in caught:
+                print(f"warning: {warning.message}", file=sys.stderr)
+
+
+def _recorded(
+    out: Path, preset: Preset, args: argparse.Namespace, methods: list[str], seeds: list[int] | None
+) -> list[RunSpec]:
+    """``--recorded``: the runs under ``out`` as recorded, filtered like a planned sweep."""
+    if not (args.aggregate_only or args.list):
+        raise ValueError("--recorded goes with --aggregate-only or --list (a recorded run is finished already)")
+    envs = _split(args.envs)
+    return [
+        spec
+        for spec in recorded_specs(out, [b.env_id for b in preset.envs])
+        if (not envs or spec.env_id in envs)
+        and (spec.method in methods or (args.variant == [] and split_variant(spec.method)[0] in methods))
+        and (seeds is None or spec.seed in seeds)
+    ]
+
+
 def main(argv: list[str] | None = None) -> int:
     """``python -m sb3_vsmbrl.benchmark learn ...``; returns 1 when a run failed, 128 + N when signal N stopped it.
 
@@ -907,7 +970,11 @@ def main(argv: list[str] | None = None) -> int:
                 raise ValueError(f"--variant {name!r} is given twice")
             variants[name] = overrides
         methods = select_methods(args, variants)
-        specs = plan_runs(preset, _split(args.envs), methods, seeds, args.n_timesteps, variants)
+        if args.recorded:
+            with _warnings_to_stderr():
+                specs = _recorded(out, preset, args, methods, seeds)
+        else:
+            specs = plan_runs(preset, _split(args.envs), methods, seeds, args.n_timesteps, variants)
     except (KeyError, ValueError) as error:
         raise SystemExit(f"learn: {error}") from error
     if args.list:
@@ -943,11 +1010,8 @@ def main(argv: list[str] | None = None) -> int:
         from sb3_vsmbrl.benchmark.report import PAPER_TABLE, aggregate
 
         paper = None if args.paper_results == "none" else args.paper_results or PAPER_TABLE
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
+        with _warnings_to_stderr():
             written = aggregate(out, specs, paper_results=paper)
-        for warning in caught:  # a run left out: one line each, without the source line a warning prints
-            print(f"warning: {warning.message}", file=sys.stderr)
         for path in written:
             print(f"wrote {path}")
     return 1 if status["failed"] else 0
