@@ -135,7 +135,11 @@ def test_cli_filters_and_dispatch(tmp_path, capsys):
     assert learn.select_methods(args) == ["sac", "value_sum-simulator", "reward_sum-simulator"]
     args = learn.build_parser().parse_args(["--dynamics", "ensemble", "--no-sac"])
     assert learn.select_methods(args) == ["value_sum-ensemble", "reward_value-ensemble", "reward_sum-ensemble"]
-    assert bench_main.main([]) == 2
+    assert bench_main.main([]) == 2 and bench_main.main(["fast"]) == 2
+    capsys.readouterr()
+    for flag in ("--help", "-h"):
+        assert bench_main.main([flag]) == 0
+        assert "learn" in capsys.readouterr().out
     assert bench_main.main(["learn", "--preset", "smoke", "--list", "--seeds", "5", "--out", str(tmp_path)]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     assert len(lines) == len(METHODS) and all(line.startswith("todo") and "seed 5" in line for line in lines)

@@ -5,6 +5,14 @@ from __future__ import annotations
 import sys
 
 USAGE = "usage: python -m sb3_vsmbrl.benchmark {learn,speed} [options]   (add --help after the command for its options)"
+HELP = f"""{USAGE}
+
+The benchmarks of sb3-vsmbrl (docs/benchmarks.md):
+
+  learn   the paper's learning comparison: SAC and VSMBRL (3 scorings x 2 on-board models) over env ids and seeds,
+          then summary.csv, table.md (the paper's Table I beside ours) and learning curves
+  speed   throughput (env steps/s against SB3 SAC) and predict() latency
+"""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -14,6 +22,9 @@ def main(argv: list[str] | None = None) -> int:
     :return: the command's exit status
     """
     argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] in ("-h", "--help"):
+        print(HELP, end="")
+        return 0
     if not argv or argv[0] not in ("learn", "speed"):
         print(USAGE, file=sys.stderr)
         return 2
