@@ -394,4 +394,6 @@ def test_vsmbrl_learns_on_cassie_with_the_simulator() -> None:
     model.learn(48)
     assert model._n_updates > 0 and model.plan_stats["calls"] > 0
     diagnostics = model.dynamics_model.diagnostics()
-    assert diagnostics["decoded_obs"] >= 3 * model.plan_stats["calls"] and diagnostics["unstable_steps"] == 0
+    # Training plans start from the env's own state, not from decoded observations.
+    assert diagnostics["env_states"] >= 3 * model.plan_stats["calls"] and diagnostics["decoded_obs"] == 0
+    assert diagnostics["unstable_steps"] == 0

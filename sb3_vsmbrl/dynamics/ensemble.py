@@ -230,9 +230,9 @@ class EnsembleDynamics(OnboardModel):
         for name, value in integers.items():
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"dynamics_kwargs: {name} must be an integer >= 1, got {value!r}")
-        for name, value, low_ok in (("learning_rate", learning_rate, False), ("weight_decay", weight_decay, True)):
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (value >= 0 if low_ok else value > 0):
-                raise ValueError(f"dynamics_kwargs: {name} must be a number {'>= 0' if low_ok else '> 0'}, got {value!r}")
+        for name, number, low_ok in (("learning_rate", learning_rate, False), ("weight_decay", weight_decay, True)):
+            if isinstance(number, bool) or not isinstance(number, (int, float)) or not (number >= 0 if low_ok else number > 0):
+                raise ValueError(f"dynamics_kwargs: {name} must be a number {'>= 0' if low_ok else '> 0'}, got {number!r}")
         self.ensemble = ProbabilisticEnsemble(obs_dim, action_dim, n_members, n_elites, hidden_size, n_layers).to(device)
         self.optimizer = th.optim.Adam(
             self.ensemble.parameters(), lr=learning_rate, weight_decay=weight_decay, fused=fused_adam_supported(device) or None

@@ -543,5 +543,5 @@ def cassie_walk_termination(obs: th.Tensor, actions: th.Tensor, next_obs: th.Ten
     return ~th.isfinite(next_obs).all(dim=1) | (next_obs[:, 0] < MIN_PELVIS_HEIGHT)
 
 
-register_decoder(CASSIE_ENV_ID, decode_observation, OBS_DIM)
+register_decoder(CASSIE_ENV_ID, decode_observation, OBS_DIM, neutral_kwargs=("command_range",))
 register_termination_fn(CASSIE_ENV_ID, cassie_walk_termination)

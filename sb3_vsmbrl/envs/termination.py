@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Callable
+from typing import Any
 
+import numpy as np
 import torch as th
 
 TerminationFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
@@ -114,7 +116,7 @@ def nondefault_kwargs(env_id: str | None, kwargs: dict[str, object]) -> dict[str
 
     try:
         entry = gym.spec(base).entry_point
-        cls = gym.envs.registration.load_env_creator(entry) if isinstance(entry, str) else entry
+        cls: Any = gym.envs.registration.load_env_creator(entry) if isinstance(entry, str) else entry
         defaults = {k: p.default for k, p in inspect.signature(cls).parameters.items()}
         registered = dict(gym.spec(base).kwargs)
     except Exception:  # an id that cannot be inspected: nothing to compare
@@ -125,6 +127,14 @@ def nondefault_kwargs(env_id: str | None, kwargs: dict[str, object]) -> dict[str
         if key not in relevant and not (key.startswith("healthy_") and key.endswith("_range")):
             continue
         default = registered.get(key, defaults.get(key, inspect.Parameter.empty))
-        if default is inspect.Parameter.empty or value != default:
+        if default is inspect.Parameter.empty or not _same(value, default):
             out[key] = value
     return out
+
+
+def _same(a: object, b: object) -> bool:
+    """Equal as values: a list, a tuple and an array of the same numbers are the same range."""
+    try:
+        return bool(np.array_equal(np.asarray(a, dtype=object), np.asarray(b, dtype=object)))
+    except Exception:
+        return a == b

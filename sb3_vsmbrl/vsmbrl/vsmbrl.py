@@ -523,6 +523,7 @@ class VSMBRL(SAC):
             model.obs_normalization = None  # type: ignore[union-attr]
             return
         rms = vec_normalize.obs_rms
+        assert not isinstance(rms, dict)  # flat Box observations only, checked at construction
         mean = th.as_tensor(rms.mean, dtype=th.float32, device=self.device)
         std = th.as_tensor(np.sqrt(rms.var + vec_normalize.epsilon), dtype=th.float32, device=self.device)
         model.obs_normalization = (mean, std)  # type: ignore[union-attr]
