@@ -9,10 +9,12 @@ override the budget and, for ``smoke`` only, shrink the networks), evaluates the
     OUT/runs/ENV/METHOD/seedS/eval.csv     one row per evaluation, written as the run goes
     OUT/runs/ENV/METHOD/seedS/done.json    the run's settings, fingerprint, wall time; its presence marks it finished
 
-A finished run whose fingerprint matches its settings is skipped, so an interrupted sweep resumes where it
-stopped. Jobs run in a local process pool (``--workers``) or on a Ray cluster (``--ray-address``). When every job
-is through, :mod:`sb3_vsmbrl.benchmark.report` aggregates the finished runs into ``summary.csv``, ``table.md``
-and one learning-curve PNG per env.
+A finished run whose files validate (:func:`load_run`: the fingerprint of its settings, every column, finite numbers,
+the whole budget) is skipped, so an interrupted sweep resumes where it stopped; SIGTERM and SIGINT end the workers and
+leave every run finished or redoable. ``--variant NAME=JSON`` adds ``METHOD+NAME`` beside every VSMBRL method, its
+constructor arguments updated, for ablations. Jobs run in a local process pool (``--workers``) or on a Ray cluster
+(``--ray-address``). When every job is through, :mod:`sb3_vsmbrl.benchmark.report` aggregates the finished runs into
+``summary.csv``, ``table.md`` (the paper's Table I beside ours) and one learning-curve PNG per env.
 """
 
 from __future__ import annotations
