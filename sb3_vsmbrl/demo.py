@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch as th
@@ -39,12 +40,20 @@ class EvalCurve(BaseCallback):
         return True
 
 
-def plot_curve(rows: list[tuple[int, float, float]], title: str, path: Path) -> None:
-    import matplotlib
-
+def _pyplot() -> Any:
+    """``matplotlib.pyplot`` on the file-only Agg backend; matplotlib is an extra (``plots``), not a dependency."""
+    try:
+        import matplotlib
+    except ImportError as error:
+        raise ImportError('the demo draws its learning curve with matplotlib: pip install "sb3-vsmbrl[plots]"') from error
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    return plt
+
+
+def plot_curve(rows: list[tuple[int, float, float]], title: str, path: Path) -> None:
+    plt = _pyplot()
     steps, mean, std = (np.array(x) for x in zip(*rows, strict=True))
     fig, ax = plt.subplots(figsize=(6, 4))
     ax.plot(steps, mean, marker="o", label="VSMBRL (value_sum)")
@@ -71,6 +80,7 @@ def main(argv: list[str] | None = None) -> None:
         "--threads", type=int, default=1, help="torch threads; these small networks run fastest on one, and more oversubscribe"
     )
     args = parser.parse_args(argv)
+    _pyplot()  # fail before training, not after it, when matplotlib is missing
     th.set_num_threads(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
