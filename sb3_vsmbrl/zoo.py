@@ -20,6 +20,7 @@ import functools
 import importlib
 import inspect
 import sys
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -92,16 +93,43 @@ def sample_vsmbrl_params(trial: Any, n_actions: int, n_envs: int, additional_arg
     )
 
 
+def _hint_packaged_file(algo: str, env_id: str, zoo_config: str) -> None:
+    """Warn when the zoo's own file, the default, lacks ``env_id`` but a packaged file has it (the baseline's)."""
+    ours = HYPERPARAMS_DIR / f"{algo}.yml"
+    if not ours.is_file():
+        return
+    import yaml
+
+    with open(ours) as file:
+        if env_id not in yaml.safe_load(file):
+            return
+    try:
+        with open(zoo_config) as file:
+            zoo_ids = yaml.safe_load(file) or {}
+    except (OSError, yaml.YAMLError):
+        return
+    if env_id not in zoo_ids:
+        warnings.warn(
+            f"{zoo_config} has no entry for {env_id} (the zoo falls back on its 'default' entry, if any); "
+            f"the sb3_vsmbrl settings for {algo} on {env_id} are -conf {ours}",
+            stacklevel=3,
+        )
+
+
 def _default_config(init: Callable[..., None]) -> Callable[..., None]:
-    """Wrap ``ExperimentManager.__init__`` so a missing ``-conf`` means our YAML for the algorithms we ship."""
+    """Wrap ``ExperimentManager.__init__``: a missing ``-conf`` means our YAML for the algorithms of
+    :data:`ZOO_CONFIGS`, and the zoo's own file, with a hint where only ours has the env id, for the others."""
     signature = inspect.signature(init)
 
     @functools.wraps(init)
     def __init__(self: Any, *args: Any, **kwargs: Any) -> None:
         init(self, *args, **kwargs)
         bound = signature.bind(self, *args, **kwargs)
-        if bound.arguments.get("config") is None and self.algo in ZOO_CONFIGS:
-            self.config = str(hyperparams_path(self.algo))
+        if bound.arguments.get("config") is None:
+            if self.algo in ZOO_CONFIGS:
+                self.config = str(hyperparams_path(self.algo))
+            else:
+                _hint_packaged_file(self.algo, str(bound.arguments["env_id"]), self.config)
 
     __init__._sb3_vsmbrl = True  # type: ignore[attr-defined]
     return __init__

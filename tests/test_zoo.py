@@ -21,6 +21,7 @@ import subprocess
 import sys
 import sysconfig
 import tarfile
+import warnings
 import zipfile
 from collections.abc import Callable
 from pathlib import Path
@@ -204,6 +205,13 @@ def test_register() -> None:
     # The zoo's own algorithms keep the zoo's own files, sac included: the baseline's YAML is one -conf away.
     assert config("sac") == str(Path(rl_zoo3.__file__).parent / "hyperparams" / "sac.yml")
     assert config("sac", config=str(hyperparams_path("sac"))) == str(hyperparams_path("sac"))
+    # Where the zoo's file lacks an id that ours has, a warning names the baseline's file.
+    with pytest.warns(UserWarning, match=r"no entry for SparseHopper-v5 .* -conf .*sac\.yml"):
+        ExperimentManager(argparse.Namespace(), "sac", "SparseHopper-v5", "unused_logs")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        config("sac")  # the zoo has Pendulum-v1
+        config("ppo")  # no file of ours
 
 
 def test_sampler_and_converter() -> None:
