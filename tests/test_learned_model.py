@@ -82,3 +82,14 @@ def test_deterministic_actions_do_not_depend_on_batch_mates(tiny):
     batch = model.predict(obs, deterministic=True)[0]
     for i in range(3):
         np.testing.assert_allclose(model.predict(obs[i], deterministic=True)[0], batch[i], atol=1e-6)
+
+
+def test_training_diagnostics_report_what_explains_a_run(tiny):
+    model = VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, **{**tiny, "imagined_warmup": 200}).learn(200)
+    d = model.training_diagnostics()
+    assert np.isfinite([d["critic_loss"], d["imagined_critic_loss"], d["model_val_mse"]]).all()
+    # The warm-up ramps the imagined updates: 200 - 96 steps after the first fit of 200 -> about half of N = 3.
+    assert d["imagined_updates_per_step"] == round(3 * (200 - 96) / 200)
+    model.predict(np.zeros((2, 3), dtype=np.float32), deterministic=True)
+    d = model.training_diagnostics()
+    assert d["deterministic_plans"] == 2 and 0 <= d["mean_overridden"] <= 2

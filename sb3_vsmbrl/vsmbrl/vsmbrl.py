@@ -362,6 +362,7 @@ class VSMBRL(SAC):
         # (a zip saved before a counter existed gets it at 0)
         self.plan_stats: dict[str, int] = {**stats, **getattr(self, "plan_stats", {})}
         self._fast_nets: tuple[Any, ...] | None = None
+        self._latest: dict[str, float] = {}
 
     def _fuse_adam(self) -> None:
         """Rebuild the actor's and critic's Adam with its fused kernel, when the user chose no optimizer settings.
@@ -667,6 +668,18 @@ class VSMBRL(SAC):
             if self._first_model_fit is None:
                 self._first_model_fit = self.num_timesteps
 
+    def training_diagnostics(self) -> dict[str, float]:
+        """What explains a run, for benchmarks and callbacks: the latest critic loss on real (D2) and imagined (D1)
+        minibatches, the on-board model's latest fit figures (``val_mse``: held-out error of the elites, in
+        normalised units), the imagined updates per SAC update now, and the planner's counters (``mean_overridden``
+        of ``deterministic_plans``: how often a deterministic plan did not take the policy's mean action)."""
+        out = dict(self._latest)
+        if self.dynamics_model is not None:
+            out.update({f"model_{k}": float(v) for k, v in self.dynamics_model.diagnostics().items()})
+            out["imagined_updates_per_step"] = float(self.n_imagined_updates(1))
+        out.update({k: float(v) for k, v in self.plan_stats.items()})
+        return out
+
     def _store_transition(
         self,
         replay_buffer: Any,
@@ -689,6 +702,8 @@ class VSMBRL(SAC):
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         super().train(gradient_steps, batch_size)
+        if "train/critic_loss" in self.logger.name_to_value:
+            self._latest["critic_loss"] = float(self.logger.name_to_value["train/critic_loss"])
         if self.dynamics_model is None:
             return
         self._train_critic_imagined(self.n_imagined_updates(gradient_steps), self.imagined_batch_size or batch_size)
@@ -732,7 +747,8 @@ class VSMBRL(SAC):
             loss.backward()
             self.critic.optimizer.step()
             losses[i] = loss.detach()
-        self.logger.record("train/imagined_critic_loss", float(losses.mean()))
+        self._latest["imagined_critic_loss"] = float(losses.mean())
+        self.logger.record("train/imagined_critic_loss", self._latest["imagined_critic_loss"])
         self.logger.record("train/n_imagined_updates", n_updates, exclude="tensorboard")
 
     def learn(
@@ -766,6 +782,7 @@ class VSMBRL(SAC):
             "_announced_ready",
             "_fast_nets",
             "_warned_fallback",
+            "_latest",
         ]
 
     def save(self, path: Any, exclude: Any = None, include: Any = None) -> None:
