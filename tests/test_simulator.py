@@ -479,3 +479,13 @@ def test_cassie_with_an_expert_is_refused():
         pytest.skip("the Menagerie Cassie model is not available")
     with pytest.raises(ValueError, match="built with expert=<function"):
         VSMBRL("MlpPolicy", env, dynamics="simulator", policy_kwargs=dict(net_arch=[8]))
+
+
+def test_the_mjdata_pool_shrinks_after_a_large_batch():
+    sim = SimulatorModel("InvertedPendulum-v5", gym.make("InvertedPendulum-v5").action_space)
+    obs = th.zeros(300, 4, dtype=th.float64)
+    sim.step(sim.reset(obs), th.zeros(300, 1))
+    assert len(sim._pool) == 300
+    small = sim.reset(obs[:4])
+    out = sim.step(small, th.zeros(4, 1))
+    assert len(sim._pool) == SimulatorModel.POOL_KEEP and th.isfinite(out.obs).all()

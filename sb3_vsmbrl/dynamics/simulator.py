@@ -512,7 +512,14 @@ class SimulatorModel(OnboardModel):
         # MuJoCo handles do not travel; the constructor arguments rebuild everything on the other side.
         return (SimulatorModel, (self.env_id, self.action_space, self.device, self.sparse_mode, self.n_threads))
 
+    #: Rows kept in the MjData pool whatever the batch (one MjData is about 0.4 MB for the built-in envs).
+    POOL_KEEP = 64
+
     def _datas(self, n: int) -> list[mujoco.MjData]:
+        if len(self._pool) > max(4 * n, self.POOL_KEEP):
+            # A large batch (a 256-observation predict adds 768 rows) must not keep its memory for good.
+            keep = max(n, self.POOL_KEEP)
+            del self._pool[keep:], self._warnings[keep:]
         while len(self._pool) < n:
             data = mujoco.MjData(self.model)
             self._pool.append(data)
