@@ -143,20 +143,27 @@ def test_pd_targets_are_nominal_plus_scaled_action_and_expert(env: gym.Env) -> N
 
 
 @needs_model
-def test_expert_from_a_saved_sb3_model(env: gym.Env, tmp_path: Path) -> None:
+def test_expert_from_an_sb3_model(env: gym.Env, tmp_path: Path) -> None:
+    """A loaded model, its policy or a saved zip (through sb3_vsmbrl.experts) acts through its deterministic predict."""
+    from sb3_vsmbrl.experts import load_expert
+
     sac = SAC("MlpPolicy", env, policy_kwargs=dict(net_arch=[8]), buffer_size=10, seed=0, device="cpu")
     sac.save(tmp_path / "expert.zip")
-    expert_env = CassieWalkEnv(expert=tmp_path / "expert.zip", expert_algo="SAC")
-    obs, _ = expert_env.reset(seed=0)
-    action = np.zeros(10, dtype=np.float32)
-    expert_env.step(action)
-    expected = np.clip(
-        NOMINAL_POSE + ACTION_SCALE * sac.predict(obs, deterministic=True)[0], *expert_env.model.actuator_ctrlrange.T
-    )
-    np.testing.assert_allclose(expert_env.data.ctrl, expected, rtol=1e-6)
-    expert_env.close()
+    for expert in (sac, sac.policy, load_expert(tmp_path / "expert.zip", "SAC")):
+        expert_env = CassieWalkEnv(expert=expert)
+        obs, _ = expert_env.reset(seed=0)
+        action = np.zeros(10, dtype=np.float32)
+        expert_env.step(action)
+        expected = np.clip(
+            NOMINAL_POSE + ACTION_SCALE * sac.predict(obs, deterministic=True)[0], *expert_env.model.actuator_ctrlrange.T
+        )
+        np.testing.assert_allclose(expert_env.data.ctrl, expected, rtol=1e-6)
+        expert_env.close()
     with pytest.raises(ValueError, match="neither VSMBRL nor"):
-        CassieWalkEnv(expert=tmp_path / "expert.zip", expert_algo="NoSuchAlgo")
+        load_expert(tmp_path / "expert.zip", "NoSuchAlgo")
+    # The env loads nothing itself: a path is refused, naming the loader.
+    with pytest.raises(ValueError, match=r"sb3_vsmbrl\.experts\.load_expert"):
+        CassieWalkEnv(expert=tmp_path / "expert.zip")
 
 
 @needs_model

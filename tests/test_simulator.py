@@ -14,8 +14,8 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 
 import sb3_vsmbrl.envs  # noqa: F401  registers the sparse ids
-from sb3_vsmbrl.dynamics import simulator
 from sb3_vsmbrl.dynamics.simulator import SUPPORTED_ENV_IDS, SimulatorModel, register_decoder, registered_env_ids
+from sb3_vsmbrl.envs import decoders
 from sb3_vsmbrl.planning import shoot
 from sb3_vsmbrl.scoring import reward_sum, value_sum
 
@@ -307,7 +307,7 @@ def test_unstable_physics_comes_back_as_nan_and_is_counted():
 
 
 def test_register_decoder_adds_an_env(monkeypatch):
-    monkeypatch.setattr(simulator, "_DECODERS", dict(simulator._DECODERS))  # keep the registry clean for others
+    monkeypatch.setattr(decoders, "_DECODERS", dict(decoders._DECODERS))  # keep the registry clean for others
 
     def decode(obs):  # InvertedPendulum under a second name
         return obs[:, :2], obs[:, 2:4]
@@ -322,8 +322,8 @@ def test_register_decoder_adds_an_env(monkeypatch):
 
 
 def test_a_decoder_registered_beside_its_env_is_found(monkeypatch, tmp_path):
-    """An env module that registers its decoder when imported needs no import by the user (as envs/cassie.py)."""
-    monkeypatch.setattr(simulator, "_DECODERS", dict(simulator._DECODERS))
+    """An env module that registers its decoder when imported needs no import by the user."""
+    monkeypatch.setattr(decoders, "_DECODERS", dict(decoders._DECODERS))
     (tmp_path / "my_pendulum_env.py").write_text(
         "from gymnasium.envs.mujoco.inverted_pendulum_v5 import InvertedPendulumEnv\n"
         "from sb3_vsmbrl.dynamics.simulator import register_decoder\n"

@@ -283,7 +283,7 @@ def load_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
 
 
 def _check_yaml_keys(cls: type, kwargs: dict[str, Any], env_id: str) -> None:
-    from sb3_vsmbrl.vsmbrl.vsmbrl import unknown_arguments
+    from sb3_vsmbrl.dynamics.base import unknown_arguments
 
     # A YAML key the harness would silently drop (normalize, n_envs, env_wrapper ...) would make the run differ
     # from what the file says; refuse it instead.
@@ -295,7 +295,7 @@ def _check_yaml_keys(cls: type, kwargs: dict[str, Any], env_id: str) -> None:
 def _apply_variant(params: dict[str, Any], method: str, variant: Mapping[str, Any]) -> None:
     """Update ``params`` (a VSMBRL method's constructor arguments) with a variant's, ``dynamics_kwargs`` key by key."""
     from sb3_vsmbrl import VSMBRL
-    from sb3_vsmbrl.vsmbrl.vsmbrl import unknown_arguments
+    from sb3_vsmbrl.dynamics.base import unknown_arguments
 
     name, dynamics = split_variant(method)[1], parse_method(method)[2]
     overrides = copy.deepcopy(dict(variant))

@@ -8,6 +8,7 @@ Actions are always in the policy's squashed space [-1, 1]; a model that needs en
 from __future__ import annotations
 
 import abc
+import inspect
 from typing import Any, NamedTuple
 
 import torch as th
@@ -56,3 +57,28 @@ class OnboardModel(abc.ABC):
     def diagnostics(self) -> dict[str, float]:
         """Counters worth logging (e.g. lossy observations); recorded under ``dynamics/``."""
         return {}
+
+    def check_env(self, env: Any) -> None:  # noqa: B027
+        """Refuse a training env (a VecEnv, or a gym env) the model cannot plan for; the agent calls it on
+        ``set_env``. A learned model plans for any env."""
+
+    def plan_next_from_env(self, env: Any, obs: Any) -> None:  # noqa: B027
+        """Offer the training VecEnv's own state for the next :meth:`reset`, whose observations will be ``obs``
+        (B, S), each repeated once per candidate; the agent calls it before every planning call of ``learn``. A model
+        that plans from observations alone ignores it."""
+
+
+def unknown_arguments(cls: type, kwargs: dict[str, Any], fixed: tuple[str, ...]) -> tuple[list[str], list[str]]:
+    """The keys of ``kwargs`` that ``cls``'s constructor does not take, and the ones it takes (less ``fixed``)."""
+    allowed = [name for name in inspect.signature(cls).parameters if name not in fixed]
+    return sorted(set(kwargs) - set(allowed)), allowed
+
+
+def check_kwargs(cls: type, kwargs: dict[str, Any], fixed: tuple[str, ...]) -> None:
+    """Unknown ``dynamics_kwargs`` keys are an error naming the keys the chosen model takes.
+
+    :param fixed: the constructor arguments the agent passes itself, which ``dynamics_kwargs`` may not set
+    """
+    unknown, allowed = unknown_arguments(cls, kwargs, fixed)
+    if unknown:
+        raise ValueError(f"dynamics_kwargs: {unknown} are not settings of {cls.__name__}; it takes {allowed}")

@@ -22,15 +22,15 @@ carries them from one imagined step to the next exactly as the real env keeps th
 counts the steps before the env's time limit truncates the episode (``inf`` where unknown: an observation carries no
 step count); a sparse id pays the truncating step's reward, as its wrapper does.
 
-Adding an env: :func:`register_decoder` (see ``docs/simulator.md``).
+Adding an env: :func:`register_decoder` (defined with the decoders in :mod:`sb3_vsmbrl.envs.decoders`, importable
+from here too; see ``docs/simulator.md``).
 """
 
 from __future__ import annotations
 
-import importlib
 import inspect
 import itertools
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
@@ -60,15 +60,36 @@ from stable_baselines3.common.vec_env import (
     VecMonitor,
     VecNormalize,
     VecVideoRecorder,
+    unwrap_vec_normalize,
 )
 
-from sb3_vsmbrl.dynamics.base import ModelStep, OnboardModel
-from sb3_vsmbrl.envs.sparse import SPARSE_BASE_IDS, SparseReward
+from sb3_vsmbrl.dynamics.base import ModelStep, OnboardModel, check_kwargs
+from sb3_vsmbrl.envs.decoders import (
+    SUPPORTED_ENV_IDS,
+    DecodeFn,
+    LossyFn,
+    ObsDecoder,
+    find_decoder,
+    register_decoder,
+    registered_env_ids,
+)
+from sb3_vsmbrl.envs.sparse import SparseReward
 
-# (M, S) float64 observations -> qpos (M, nq), qvel (M, nv)
-DecodeFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
-# (M, S) float64 observations -> (M,) bool, rows the observation cannot describe exactly
-LossyFn = Callable[[np.ndarray], np.ndarray]
+# The decoders are env knowledge (sb3_vsmbrl.envs.decoders); their names stay importable from here, where the docs
+# show them.
+__all__ = [
+    "NEUTRAL_KWARGS",
+    "NEUTRAL_VEC_WRAPPERS",
+    "NEUTRAL_WRAPPERS",
+    "SIMULATOR_SPARSE_MODES",
+    "SUPPORTED_ENV_IDS",
+    "DecodeFn",
+    "LossyFn",
+    "ObsDecoder",
+    "SimulatorModel",
+    "register_decoder",
+    "registered_env_ids",
+]
 
 # What mj_step reads of a state besides the model; ctrl is set by env.step, applied forces stay zero.
 _STATE_SPEC = mujoco.mjtState.mjSTATE_QPOS | mujoco.mjtState.mjSTATE_QVEL | mujoco.mjtState.mjSTATE_ACT
@@ -109,192 +130,6 @@ NEUTRAL_KWARGS: frozenset[str] = frozenset(
         "reset_noise_scale",
     }
 )
-
-
-@dataclass(frozen=True)
-class ObsDecoder:
-    """How to rebuild the MuJoCo state of one env id from its observations.
-
-    :param decode: (M, S) observations -> qpos (M, nq), qvel (M, nv); ``act`` starts at 0
-    :param obs_dim: S, checked against the env's observation space at construction
-    :param base_env_id: the Gymnasium id whose unwrapped env gives physics, reward and termination
-    :param lossy: rows whose observation the env made inexact (e.g. clipped velocities), counted under
-        ``lossy_name`` in :meth:`SimulatorModel.diagnostics`
-    :param lossy_name: the counter's name
-    :param pre_step_fields: ``MjData`` fields the env's ``step`` reads before it simulates (see the module doc)
-    :param sparse: the id pays its reward only on the episode's last step (:mod:`sb3_vsmbrl.envs.sparse`)
-    :param neutral_kwargs: constructor arguments of the env, besides :data:`NEUTRAL_KWARGS`, that change no step
-    """
-
-    decode: DecodeFn
-    obs_dim: int
-    base_env_id: str
-    lossy: LossyFn | None = None
-    lossy_name: str = "lossy_obs"
-    pre_step_fields: tuple[str, ...] = ()
-    sparse: bool = False
-    neutral_kwargs: frozenset[str] = frozenset()
-
-
-_DECODERS: dict[str, ObsDecoder] = {}
-
-
-def register_decoder(
-    env_id: str,
-    decode: DecodeFn,
-    obs_dim: int,
-    *,
-    base_env_id: str | None = None,
-    lossy: LossyFn | None = None,
-    lossy_name: str = "lossy_obs",
-    pre_step_fields: Sequence[str] = (),
-    sparse: bool = False,
-    neutral_kwargs: Iterable[str] = (),
-) -> None:
-    """Teach :class:`SimulatorModel` a new env id (or replace the decoder of a known one).
-
-    The env must be a Gymnasium ``MujocoEnv`` whose ``step`` depends on nothing but its ``MjData`` (state and the
-    listed pre-step fields): the model swaps one ``MjData`` per row into a single unwrapped instance of it.
-
-    :param env_id: the id VSMBRL is given (``VSMBRL(..., env_id=...)`` or the env's registered id)
-    :param decode: (M, S) float64 observations -> qpos (M, nq), qvel (M, nv); coordinates the observation
-        leaves out must be ones that neither dynamics nor reward depend on (set them to 0)
-    :param obs_dim: S
-    :param base_env_id: the Gymnasium id built with ``gym.make(...).unwrapped`` to step; default ``env_id``
-    :param lossy: optional (M, S) -> (M,) bool, rows the observation cannot describe exactly
-    :param lossy_name: name of the diagnostics counter of ``lossy`` rows
-    :param pre_step_fields: ``MjData`` fields (e.g. ``"xpos"``) that ``env.step`` reads before simulating
-    :param sparse: pay the reward only on the episode's last step (see :data:`SIMULATOR_SPARSE_MODES`)
-    :param neutral_kwargs: constructor arguments, besides :data:`NEUTRAL_KWARGS`, that only change how an episode
-        starts (e.g. the range a command is drawn from at reset): a training env may set them to anything. Any
-        other argument must keep the value the model's own env (``gym.make(base_env_id)``) has.
-    """
-    for field in pre_step_fields:
-        if not hasattr(mujoco.MjData, field):
-            raise ValueError(f"register_decoder({env_id!r}): MjData has no field {field!r}")
-    _DECODERS[env_id] = ObsDecoder(
-        decode,
-        int(obs_dim),
-        base_env_id or env_id,
-        lossy,
-        lossy_name,
-        tuple(pre_step_fields),
-        sparse,
-        frozenset(neutral_kwargs),
-    )
-
-
-def _find_decoder(env_id: str) -> ObsDecoder | None:
-    """The decoder of ``env_id``; for a Gymnasium id not known yet, its entry point's module is imported first, so
-    an env that registers its decoder next to its class (as ``sb3_vsmbrl.envs.cassie`` does) is found without
-    the user importing it."""
-    if env_id not in _DECODERS and env_id in gym.registry:
-        entry_point = gym.registry[env_id].entry_point
-        if isinstance(entry_point, str):
-            importlib.import_module(entry_point.split(":")[0])
-    return _DECODERS.get(env_id)
-
-
-def registered_env_ids() -> list[str]:
-    """Every id :class:`SimulatorModel` accepts now: the built-in ones and those added by :func:`register_decoder`."""
-    return sorted(_DECODERS)
-
-
-# ------------------------------------------------------------------ built-in decoders (Gymnasium v5, default args)
-#
-# Why the left-out coordinates may be 0: the observations drop the root's x (and y for Ant and Humanoid). The
-# floor is a MuJoCo plane, which collides as an infinite plane whatever its ``size`` (that only draws it),
-# gravity is uniform and nothing else in these models depends on where the body stands. A shift in x/y moves the
-# whole future trajectory by the same shift; rewards read x/y only as the displacement over one step (forward
-# velocity) and terminations read z and angles. tests/test_simulator.py checks this by shifting real states.
-
-
-def _planar(nq: int) -> DecodeFn:
-    """Hopper, Walker2d, HalfCheetah: obs = qpos[1:], qvel (rootx left out)."""
-
-    def decode(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        qpos = np.concatenate([np.zeros((obs.shape[0], 1)), obs[:, : nq - 1]], axis=1)  # (M, nq) x = 0
-        return qpos, obs[:, nq - 1 : 2 * nq - 1]
-
-    return decode
-
-
-def _free_root(nq: int, nv: int) -> DecodeFn:
-    """Ant, Humanoid: obs = qpos[2:], qvel, then derived forces the next step recomputes (x, y left out)."""
-
-    def decode(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        qpos = np.concatenate([np.zeros((obs.shape[0], 2)), obs[:, : nq - 2]], axis=1)  # (M, nq) x = y = 0
-        return qpos, obs[:, nq - 2 : nq - 2 + nv]
-
-    return decode
-
-
-def _clipped(start: int, stop: int) -> LossyFn:
-    """The env clips ``obs[:, start:stop]`` (velocities) to [-10, 10]: a component at the bound may be clipped."""
-
-    def lossy(obs: np.ndarray) -> np.ndarray:
-        return np.asarray((np.abs(obs[:, start:stop]) >= 10.0).any(axis=1))
-
-    return lossy
-
-
-def _decode_inverted_pendulum(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    return obs[:, :2], obs[:, 2:4]  # obs = qpos, qvel: nothing left out
-
-
-def _decode_inverted_double_pendulum(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    # obs = x, sin(q1, q2), cos(q1, q2), clip(qvel), clip(qfrc_constraint[0]). Both hinges are unlimited and have
-    # no spring, so physics and reward see the angles only through sin/cos: the atan2 branch is as good as any.
-    qpos = np.concatenate([obs[:, :1], np.arctan2(obs[:, 1:3], obs[:, 3:5])], axis=1)  # (M, 3)
-    return qpos, obs[:, 5:8]
-
-
-# Reacher's elbow is limited to [-3, 3] rad (reacher.xml). Inside the limit atan2 returns the true angle; a soft
-# limit can be overrun, and an elbow beyond +-3 could be the atan2 value or its 2*pi twin beyond the other limit.
-_REACHER_ELBOW_LIMIT = 3.0
-
-
-def _decode_reacher(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    # obs = cos(q0, q1), sin(q0, q1), target x/y (qpos[2:]), qvel[:2], fingertip - target (derived).
-    # The shoulder is unlimited without a spring, so its 2*pi branch does not matter. The target's slide joints
-    # have no actuator, damping, contact or gravity along them and start at rest (reset_model), so their qvel is 0.
-    qpos = np.concatenate([np.arctan2(obs[:, 2:4], obs[:, 0:2]), obs[:, 4:6]], axis=1)  # (M, 4)
-    qvel = np.concatenate([obs[:, 6:8], np.zeros((obs.shape[0], 2))], axis=1)  # (M, 4)
-    return qpos, qvel
-
-
-def _reacher_ambiguous(obs: np.ndarray) -> np.ndarray:
-    return np.asarray(np.abs(np.arctan2(obs[:, 3], obs[:, 1])) > _REACHER_ELBOW_LIMIT)
-
-
-register_decoder("Hopper-v5", _planar(6), 11, lossy=_clipped(5, 11), lossy_name="clipped_obs")
-register_decoder("Walker2d-v5", _planar(9), 17, lossy=_clipped(8, 17), lossy_name="clipped_obs")
-register_decoder("HalfCheetah-v5", _planar(9), 17)
-# Ant's step reads the torso's xpos, Humanoid's its mass centre (xipos) before simulating: carried fields.
-register_decoder("Ant-v5", _free_root(15, 14), 105, pre_step_fields=("xpos",))
-register_decoder("Humanoid-v5", _free_root(24, 23), 348, pre_step_fields=("xipos",))
-register_decoder("InvertedPendulum-v5", _decode_inverted_pendulum, 4)
-register_decoder(
-    "InvertedDoublePendulum-v5", _decode_inverted_double_pendulum, 9, lossy=_clipped(5, 8), lossy_name="clipped_obs"
-)
-register_decoder("Reacher-v5", _decode_reacher, 10, lossy=_reacher_ambiguous, lossy_name="ambiguous_angle_obs")
-# A sparse id plans on its base env's dense physics; only the reward convention changes (SimulatorModel.step).
-for _sparse_id, _base_id in SPARSE_BASE_IDS.items():
-    _base = _DECODERS[_base_id]
-    register_decoder(
-        _sparse_id,
-        _base.decode,
-        _base.obs_dim,
-        base_env_id=_base_id,
-        lossy=_base.lossy,
-        lossy_name=_base.lossy_name,
-        pre_step_fields=_base.pre_step_fields,
-        sparse=True,
-        neutral_kwargs=_base.neutral_kwargs,
-    )
-
-#: The ids supported out of the box; :func:`registered_env_ids` adds those registered later.
-SUPPORTED_ENV_IDS: tuple[str, ...] = tuple(registered_env_ids())
 
 
 # ------------------------------------------------------------------ what a training env is (SimulatorModel.check_env)
@@ -382,6 +217,21 @@ def _remote_facts(env: VecEnv) -> list[_EnvFacts]:
     return facts
 
 
+def _sparse_mode_of(env: VecEnv | None) -> str | None:
+    """The ``SparseReward`` mode a VecEnv's envs pay their reward with; None when they are not wrapped in it."""
+    if not isinstance(env, VecEnv):
+        return None
+    wrapped = env.env_is_wrapped(SparseReward)
+    if not any(wrapped):
+        return None
+    modes = set(env.get_attr("mode")) if all(wrapped) else set()
+    if len(modes) != 1:
+        raise ValueError(
+            "env: dynamics='simulator' needs every env wrapped in SparseReward with one mode, or none of them wrapped"
+        )
+    return str(modes.pop())
+
+
 def _same(a: Any, b: Any) -> bool:
     """Equal values, numpy arrays and nested containers included (a tuple equals the list of its items)."""
     if a is b:
@@ -425,8 +275,8 @@ class SimulatorModel(OnboardModel):
         step pays its dense reward, as ``SparseReward(mode="last")``) or "dense" (the base env's reward)
     :param n_threads: split the rows of a step over this many threads, each with its own env instance. MuJoCo
         releases the GIL while it simulates, so heavy models (Ant, Humanoid) gain where cores are free; the
-        env's Python code still runs one thread at a time. 1 (no threads) is the measured best on 2 shared
-        cores (docs/simulator.md).
+        env's Python code still runs one thread at a time, so on busy cores they gain nothing (measured in
+        docs/simulator.md). Default 1, no threads.
     :raises ValueError: for an unknown env id (listing the supported ones) or an action space other than the env's
     """
 
@@ -438,7 +288,7 @@ class SimulatorModel(OnboardModel):
         sparse_mode: str = "last",
         n_threads: int = 1,
     ) -> None:
-        decoder = _find_decoder(env_id)
+        decoder = find_decoder(env_id)
         if decoder is None:
             raise ValueError(
                 f"dynamics='simulator' does not know env id {env_id!r}. Supported: {registered_env_ids()}. "
@@ -508,6 +358,63 @@ class SimulatorModel(OnboardModel):
         self._thread_envs = [self.env] + [gym.make(self.decoder.base_env_id).unwrapped for _ in range(n_threads - 1)]
         self._executor = ThreadPoolExecutor(n_threads) if n_threads > 1 else None
 
+    @classmethod
+    def for_env(
+        cls,
+        env: VecEnv | None,
+        env_id: str | None,
+        action_space: spaces.Box,
+        device: th.device | str = "cpu",
+        dynamics_kwargs: dict[str, Any] | None = None,
+    ) -> SimulatorModel:
+        """The model of a training env, paying rewards the way it does (``VSMBRL(dynamics="simulator")``).
+
+        A sparse id's model follows ``SparseReward(mode="last")`` unless told otherwise; when the env is wrapped in
+        ``SparseReward``, its mode is read from the env, so an env built with ``mode="dense"`` is planned on the
+        dense reward without ``dynamics_kwargs``. A ``sparse_mode`` that contradicts the env is an error, and so is
+        an env the model does not copy (:meth:`check_env`: wrappers, constructor arguments).
+
+        :param env: the training VecEnv; None (a model loaded without one) checks nothing about it
+        :param env_id: the id to copy (the env's registered id, or the sparse id of an env wrapped by hand)
+        :param action_space: the agent's action space
+        :param device: see the class
+        :param dynamics_kwargs: the remaining constructor arguments (``sparse_mode``, ``n_threads``)
+        :raises ValueError: naming the argument or the env's wrapper
+        """
+        if env is not None and unwrap_vec_normalize(env) is not None:
+            raise ValueError("dynamics='simulator' rebuilds MuJoCo states from raw observations: do not use VecNormalize")
+        if env_id is None:
+            raise ValueError("dynamics='simulator' needs env_id: pass env as a registered id string or env_id=")
+        # Before the settings: with an env it cannot copy, dynamics_kwargs meant for the ensemble are not the problem.
+        if find_decoder(env_id) is None:
+            raise ValueError(
+                f"dynamics='simulator': env_id={env_id!r} has no exact simulator copy; supported ids: "
+                f"{registered_env_ids()} (use dynamics='ensemble' for other envs)"
+            )
+        kwargs = dict(dynamics_kwargs or {})
+        check_kwargs(cls, kwargs, fixed=("env_id", "action_space", "device"))
+        env_mode = _sparse_mode_of(env)
+        if env_mode == "cumulative":
+            raise ValueError(
+                "env: SparseReward(mode='cumulative') pays the episode's summed reward, which needs the episode's past "
+                "return; dynamics='simulator' cannot know it (use mode='last', the paper's, or 'dense')"
+            )
+        if env_mode is not None:
+            given = kwargs.setdefault("sparse_mode", env_mode)
+            if given != env_mode:
+                raise ValueError(
+                    f"dynamics_kwargs: sparse_mode={given!r}, but the env pays its reward with SparseReward(mode={env_mode!r})"
+                )
+        model = cls(env_id, action_space, device, **kwargs)
+        if env_mode not in (None, "dense") and not model.decoder.sparse:
+            raise ValueError(
+                f"env: wrapped in SparseReward(mode={env_mode!r}), but env_id={env_id!r} is a dense id, so the "
+                "simulator would plan on dense rewards: pass the sparse id as env_id (e.g. 'SparseHopper-v5')"
+            )
+        if env is not None:
+            model.check_env(env)
+        return model
+
     def __reduce__(self) -> tuple[type, tuple]:
         # MuJoCo handles do not travel; the constructor arguments rebuild everything on the other side.
         return (SimulatorModel, (self.env_id, self.action_space, self.device, self.sparse_mode, self.n_threads))
@@ -546,7 +453,7 @@ class SimulatorModel(OnboardModel):
 
     def env_states(self, env: VecEnv) -> th.Tensor:
         """(B, Z) states of a VecEnv's envs, read from their own ``MjData`` (through ``get_attr``, so a
-        ``SubprocVecEnv`` works too: each ``MjData`` is pickled, about 0.7 MB for the built-in envs).
+        ``SubprocVecEnv`` works too, at the cost of pickling each ``MjData``: docs/simulator.md).
 
         The steps left before the time limit are read from each env's ``TimeLimit`` where the model pays a sparse
         reward (the only use it has); elsewhere they stay unknown.

@@ -1,4 +1,10 @@
-"""The package's Gymnasium ids, registered on ``import sb3_vsmbrl`` (or ``--gym-packages sb3_vsmbrl`` in the zoo)."""
+"""The package's Gymnasium ids, registered on ``import sb3_vsmbrl`` (or ``--gym-packages sb3_vsmbrl`` in the zoo).
+
+What an env is lives here, once, and nothing here imports the on-board models or the algorithm: its registration
+and time limit (below), its termination function for learned-model rollouts (:mod:`sb3_vsmbrl.envs.termination`),
+how its observation maps to a MuJoCo state (:mod:`sb3_vsmbrl.envs.decoders`), and the sparse-reward variants
+(:mod:`sb3_vsmbrl.envs.sparse`).
+"""
 
 from __future__ import annotations
 
@@ -6,6 +12,7 @@ from typing import Any
 
 from gymnasium.envs.registration import register, registry
 
+from sb3_vsmbrl.envs import cassie
 from sb3_vsmbrl.envs.sparse import (
     SPARSE_BASE_IDS,
     SparseReward,
@@ -37,6 +44,6 @@ for _sparse_id, _base_id in SPARSE_BASE_IDS.items():
         additional_wrappers=_spec.additional_wrappers,
     )
 
-# Cassie (sb3_vsmbrl/envs/cassie.py, docs/cassie.md): 300 steps of 30 ms = cassie.TIME_LIMIT (9 s). The Menagerie
-# model is looked up when an env is built, so registering needs neither the model nor mujoco-menagerie.
-register_env("CassieWalk-v0", "sb3_vsmbrl.envs.cassie:CassieWalkEnv", max_episode_steps=300)
+# Cassie (docs/cassie.md): its module also registers its decoder and termination function. The Menagerie model is
+# looked up when an env is built, so registering needs neither the model nor mujoco-menagerie.
+register_env(cassie.CASSIE_ENV_ID, f"{cassie.__name__}:CassieWalkEnv", max_episode_steps=cassie.MAX_EPISODE_STEPS)

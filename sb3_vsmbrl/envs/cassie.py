@@ -13,8 +13,8 @@ into this project. Two edits are made on the parsed model, nothing else changes:
   :data:`TORQUE_LIMITS`), so MuJoCo evaluates the PD law inside every ``mj_step``;
 * twelve inert ``controller-*`` slide joints (one body each, no geom) hold the controller's memory (gait phase,
   command, last action) as MuJoCo state, so ``qpos``/``qvel`` are the env's whole state: the exact-simulator
-  on-board model (:mod:`sb3_vsmbrl.dynamics.simulator`) rebuilds it from an observation with
-  :func:`decode_observation`.
+  on-board model rebuilds it from an observation with :func:`decode_observation` (registered here with
+  :func:`sb3_vsmbrl.envs.decoders.register_decoder`).
   The joints have no force on them (gravity is normal to their axis, no damping, no contacts), so MuJoCo leaves
   them where the env writes them.
 
@@ -48,11 +48,10 @@ itself never truncates, as Gymnasium's MuJoCo envs, so ``gym.make(..., max_episo
 
 from __future__ import annotations
 
-import importlib
 import os
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import mujoco
 import numpy as np
@@ -60,9 +59,8 @@ import torch as th
 from gymnasium import spaces, utils
 from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 from numpy.typing import NDArray
-from stable_baselines3.common.base_class import BaseAlgorithm
 
-from sb3_vsmbrl.dynamics.simulator import register_decoder
+from sb3_vsmbrl.envs.decoders import register_decoder
 from sb3_vsmbrl.envs.termination import register_termination_fn
 
 __all__ = [
@@ -86,7 +84,6 @@ __all__ = [
     "cassie_walk_termination",
     "decode_observation",
     "find_cassie_model",
-    "load_expert",
     "standing_qpos",
 ]
 
@@ -113,11 +110,10 @@ MOTOR_JOINTS = (
     "right-foot",
 )
 # Joint-side gains (N m / rad, N m s / rad) per leg: roll, yaw, pitch, knee, foot. The knee and foot are stiffer
-# than the gains usually quoted for walking (100, 100, 88, 96, 50) because the leg springs (shin 1500, heel
-# 1250 N m / rad) make Cassie on fixed targets an inverted pendulum on soft joints: with those gains the knees sag,
-# the closed loop has unstable modes (+2.8 /s in pitch, +3.5 /s in roll at its balanced stance) and Cassie falls
-# within 0.9 s. With these, no eigenvalue of the linearised closed loop at the settled stance has a real part above
-# 1e-5 (numerical zero) and the nominal stance holds for as long as it was simulated (20 s); see docs/cassie.md.
+# than the gains usually quoted for walking because the leg springs make Cassie on fixed targets an inverted
+# pendulum on soft joints: with those gains the closed loop at the balanced stance has unstable modes and Cassie
+# falls; with these it has none and the nominal stance holds (docs/cassie.md, "Why these gains", has the eigenvalues
+# and the check).
 KP = np.array([400.0, 300.0, 400.0, 1500.0, 600.0] * 2)
 KD = np.array([20.0, 15.0, 10.0, 25.0, 8.0] * 2)
 # Joint torque limits (N m): the Menagerie motors' ctrlrange times their gear (4.5 x 25, 12.2 x 16, 0.9 x 50).
@@ -135,7 +131,7 @@ GAIT_BLEND = 0.2  # width of the smooth stance/swing switch, in units of sin(2 p
 COMMAND_RANGE = (0.0, 1.0)  # m/s, forward speed drawn at reset
 MIN_PELVIS_HEIGHT = 0.6  # m; the settled stance holds the pelvis at about 0.95 m
 TIME_LIMIT = 9.0  # s, applied by the registration's TimeLimit wrapper
-MAX_EPISODE_STEPS = round(TIME_LIMIT / CONTROL_DT)  # 300, written as a literal in sb3_vsmbrl/envs/__init__.py
+MAX_EPISODE_STEPS = round(TIME_LIMIT / CONTROL_DT)  # 300, the registration's max_episode_steps (sb3_vsmbrl/envs)
 RESET_NOISE_SCALE = 0.02  # half-width of the uniform noise on every robot velocity at reset (m/s, rad/s)
 SETTLE_TIME = 4.0  # s of simulation that brings the "home" keyframe to rest on the nominal targets
 
@@ -165,6 +161,7 @@ OBS_DIM = 78
 
 _UNSTABLE = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC)
 
+#: An expert as the env calls it: observation (OBS_DIM,) -> action offsets (NUM_MOTORS,), in action units.
 Expert = Callable[[NDArray[np.float64]], Any]
 
 
@@ -269,36 +266,23 @@ def standing_qpos(xml_path: str | os.PathLike[str], model: mujoco.MjModel | None
 
 
 # ------------------------------------------------------------------------------------------------ the expert
-def _algorithm_class(name: str) -> type[BaseAlgorithm]:
-    """An SB3-style algorithm class by (case-insensitive) name: SB3's, sb3-contrib's, or VSMBRL."""
-    if name.upper() == "VSMBRL":
-        from sb3_vsmbrl.vsmbrl import VSMBRL
+def _as_expert(expert: Any) -> Expert | None:
+    """The ``expert`` argument as the env calls it: a model or policy through its deterministic ``predict``."""
+    if expert is None:
+        return None
+    if callable(getattr(expert, "predict", None)):
+        model = expert
 
-        return VSMBRL
-    for module_name in ("stable_baselines3", "sb3_contrib"):
-        try:
-            module = importlib.import_module(module_name)
-        except ImportError:
-            continue
-        for attr in getattr(module, "__all__", dir(module)):
-            if attr.lower() == name.lower():
-                return getattr(module, attr)
-    raise ValueError(f"expert_algo={name!r} is neither VSMBRL nor an algorithm of stable_baselines3 or sb3_contrib")
+        def predict(obs: NDArray[np.float64]) -> Any:
+            return model.predict(obs, deterministic=True)[0]
 
-
-def load_expert(path: str | os.PathLike[str], algo: str | type[BaseAlgorithm] = "SAC") -> Expert:
-    """A saved SB3 model as an expert: ``obs -> model.predict(obs, deterministic=True)[0]`` on the CPU.
-
-    :param path: the ``.zip`` written by ``model.save``
-    :param algo: its algorithm, a class or a name ("SAC", "TD3", "PPO", "VSMBRL", "TQC", ...); a zip does not say
-    """
-    algo_class = _algorithm_class(algo) if isinstance(algo, str) else algo
-    model = algo_class.load(Path(path), device="cpu")
-
-    def expert(obs: NDArray[np.float64]) -> NDArray[np.float64]:
-        return model.predict(obs, deterministic=True)[0]
-
-    return expert
+        return predict
+    if callable(expert):
+        return cast(Expert, expert)
+    raise ValueError(
+        f"expert={expert!r}: pass a callable obs -> action, or a loaded SB3 model or policy; load a saved one with "
+        "sb3_vsmbrl.experts.load_expert(path, algo)"
+    )
 
 
 # --------------------------------------------------------------------------------------------------- the env
@@ -306,9 +290,9 @@ class CassieWalkEnv(MujocoEnv, utils.EzPickle):
     """Cassie walking forward at a commanded speed with 2 kHz PD control and 30 ms actions (module docstring).
 
     :param expert: None (targets are the nominal pose plus the action), a callable ``obs -> action`` whose output
-        (in action units) is added to the agent's action before the PD controller, or the path of a saved SB3
-        model used the same way (see :func:`load_expert`)
-    :param expert_algo: algorithm of a saved expert model (class or name)
+        (in action units) is added to the agent's action before the PD controller, or a loaded SB3 model or policy
+        (anything with ``predict``), used as ``expert.predict(obs, deterministic=True)[0]``. A model saved on disk:
+        ``sb3_vsmbrl.experts.load_expert(path, algo)`` (the envs import no algorithm)
     :param command_range: (low, high) forward speed in m/s, drawn uniformly at each reset; equal bounds fix it
     :param reset_noise_scale: half-width of the uniform noise added to every robot velocity at reset
     :param model_path: a Menagerie-compatible ``scene.xml``; default: :func:`find_cassie_model`
@@ -321,8 +305,7 @@ class CassieWalkEnv(MujocoEnv, utils.EzPickle):
 
     def __init__(
         self,
-        expert: Expert | str | os.PathLike[str] | None = None,
-        expert_algo: str | type[BaseAlgorithm] = "SAC",
+        expert: Expert | Any = None,
         command_range: tuple[float, float] = COMMAND_RANGE,
         reset_noise_scale: float = RESET_NOISE_SCALE,
         model_path: str | os.PathLike[str] | None = None,
@@ -333,7 +316,6 @@ class CassieWalkEnv(MujocoEnv, utils.EzPickle):
         utils.EzPickle.__init__(
             self,
             expert=expert,
-            expert_algo=expert_algo,
             command_range=command_range,
             reset_noise_scale=reset_noise_scale,
             model_path=model_path,
@@ -341,6 +323,7 @@ class CassieWalkEnv(MujocoEnv, utils.EzPickle):
             width=width,
             height=height,
         )
+        self._expert = _as_expert(expert)
         low, high = float(command_range[0]), float(command_range[1])
         if low > high:
             raise ValueError(f"command_range={command_range}: low > high")
@@ -358,11 +341,6 @@ class CassieWalkEnv(MujocoEnv, utils.EzPickle):
             height=height,
             default_camera_config={"trackbodyid": 1, "distance": 3.0, "elevation": -15.0, "azimuth": 150.0},
         )
-        self._expert: Expert | None
-        if expert is None or callable(expert):
-            self._expert = expert
-        else:
-            self._expert = load_expert(expert, expert_algo)
         ranges = np.array([self.model.joint(name).range for name in MOTOR_JOINTS])  # (10, 2)
         self._target_low, self._target_high = ranges[:, 0], ranges[:, 1]
         self._feet = [self.model.body(name).id for name in ("left-foot", "right-foot")]
@@ -423,8 +401,7 @@ class CassieWalkEnv(MujocoEnv, utils.EzPickle):
 
         Stepping from there gives what stepping from the original state gave, up to the warm start of MuJoCo's
         constraint solver, which no observation carries and which the Menagerie model's single solver iteration
-        makes visible: over 300 random-action steps the next observation differed by 1e-7 (median) and at worst by
-        1.4 rad/s in a heel-spring velocity at a touch-down; the reward by at most 5e-4.
+        makes visible at touch-downs (measured in docs/cassie.md, "On-board models").
         """
         qpos, qvel = decode_observation(np.asarray(obs, dtype=np.float64)[None])
         mujoco.mj_resetData(self.model, self.data)

@@ -3,7 +3,6 @@ by value summation (Raisi et al., "Value Summation: A Novel Scoring Function for
 
 from __future__ import annotations
 
-import inspect
 import time
 import warnings
 from typing import Any, ClassVar, TypeVar
@@ -20,8 +19,8 @@ from stable_baselines3.common.vec_env import VecEnv
 from torch.nn import functional as F
 
 from sb3_vsmbrl.buffers import ImaginedReplayBuffer
-from sb3_vsmbrl.dynamics.base import OnboardModel
-from sb3_vsmbrl.envs.sparse import SparseReward
+from sb3_vsmbrl.dynamics import DYNAMICS
+from sb3_vsmbrl.dynamics.base import OnboardModel, check_kwargs
 from sb3_vsmbrl.envs.termination import TerminationFn, get_termination_fn, nondefault_kwargs
 from sb3_vsmbrl.optim import fused_adam_supported
 from sb3_vsmbrl.planning import Plan, PolicyFn, ValueFn, shoot
@@ -30,8 +29,6 @@ from sb3_vsmbrl.vsmbrl.nets import FastActor, FastCritics
 from sb3_vsmbrl.vsmbrl.policies import CnnPolicy, MlpPolicy, MultiInputPolicy
 
 SelfVSMBRL = TypeVar("SelfVSMBRL", bound="VSMBRL")
-
-DYNAMICS = ("ensemble", "simulator")
 
 
 def _env_id_of(env: Any) -> str | None:
@@ -50,34 +47,6 @@ def _spec_kwargs_of(env: Any) -> dict[str, Any]:
     except Exception:
         return {}
     return dict(getattr(spec, "kwargs", None) or {})
-
-
-def _sparse_mode_of(env: Any) -> str | None:
-    """The ``SparseReward`` mode a VecEnv's envs pay their reward with; None when they are not wrapped in it."""
-    if not isinstance(env, VecEnv):
-        return None
-    wrapped = env.env_is_wrapped(SparseReward)
-    if not any(wrapped):
-        return None
-    modes = set(env.get_attr("mode")) if all(wrapped) else set()
-    if len(modes) != 1:
-        raise ValueError(
-            "env: dynamics='simulator' needs every env wrapped in SparseReward with one mode, or none of them wrapped"
-        )
-    return str(modes.pop())
-
-
-def unknown_arguments(cls: type, kwargs: dict[str, Any], fixed: tuple[str, ...]) -> tuple[list[str], list[str]]:
-    """The keys of ``kwargs`` that ``cls``'s constructor does not take, and the ones it takes (less ``fixed``)."""
-    allowed = [name for name in inspect.signature(cls).parameters if name not in fixed]
-    return sorted(set(kwargs) - set(allowed)), allowed
-
-
-def _check_kwargs(cls: type, kwargs: dict[str, Any], fixed: tuple[str, ...]) -> None:
-    """Unknown ``dynamics_kwargs`` keys are an error naming the keys the chosen model takes."""
-    unknown, allowed = unknown_arguments(cls, kwargs, fixed)
-    if unknown:
-        raise ValueError(f"dynamics_kwargs: {unknown} are not settings of {cls.__name__}; it takes {allowed}")
 
 
 def _finite_actions(actions: np.ndarray) -> np.ndarray:
@@ -380,11 +349,14 @@ class VSMBRL(SAC):
 
     def _make_dynamics(self) -> OnboardModel:
         if self.dynamics == "simulator":
-            return self._make_simulator()
+            from sb3_vsmbrl.dynamics.simulator import SimulatorModel
+
+            # The exact simulator reads what it needs of the env itself (its id, wrappers, reward convention).
+            return SimulatorModel.for_env(self.env, self.env_id, self.action_space, self.device, self.dynamics_kwargs)  # type: ignore[arg-type]
         from sb3_vsmbrl.dynamics.ensemble import EnsembleDynamics
 
         obs_dim, action_dim = _flat_dim(self.observation_space), _flat_dim(self.action_space)
-        _check_kwargs(EnsembleDynamics, self.dynamics_kwargs, fixed=("obs_dim", "action_dim", "termination_fn", "device"))
+        check_kwargs(EnsembleDynamics, self.dynamics_kwargs, fixed=("obs_dim", "action_dim", "termination_fn", "device"))
         termination = self.termination_fn
         if termination is None:
             termination = get_termination_fn(self.env_id)
@@ -397,52 +369,6 @@ class VSMBRL(SAC):
                     stacklevel=3,
                 )
         return EnsembleDynamics(obs_dim, action_dim, termination, self.device, **self.dynamics_kwargs)
-
-    def _make_simulator(self) -> OnboardModel:
-        """The exact simulator, paying rewards the way the training env does.
-
-        A sparse id's model follows ``SparseReward(mode="last")`` unless told otherwise; when the env is wrapped in
-        ``SparseReward``, its mode is read from the env, so an env built with ``mode="dense"`` is planned on the
-        dense reward without ``dynamics_kwargs``. A ``sparse_mode`` that contradicts the env is an error, and so is
-        an env the model does not copy (``SimulatorModel.check_env``: wrappers, constructor arguments).
-        """
-        from sb3_vsmbrl.dynamics.simulator import SimulatorModel
-
-        if self._vec_normalize_env is not None:
-            raise ValueError("dynamics='simulator' rebuilds MuJoCo states from raw observations: do not use VecNormalize")
-        if self.env_id is None:
-            raise ValueError("dynamics='simulator' needs env_id: pass env as a registered id string or env_id=")
-        from sb3_vsmbrl.dynamics.simulator import _find_decoder, registered_env_ids
-
-        # Before the settings: with an env it cannot copy, dynamics_kwargs meant for the ensemble are not the problem.
-        if _find_decoder(self.env_id) is None:
-            raise ValueError(
-                f"dynamics='simulator': env_id={self.env_id!r} has no exact simulator copy; supported ids: "
-                f"{registered_env_ids()} (use dynamics='ensemble' for other envs)"
-            )
-        _check_kwargs(SimulatorModel, self.dynamics_kwargs, fixed=("env_id", "action_space", "device"))
-        kwargs = dict(self.dynamics_kwargs)
-        env_mode = _sparse_mode_of(self.env)
-        if env_mode == "cumulative":
-            raise ValueError(
-                "env: SparseReward(mode='cumulative') pays the episode's summed reward, which needs the episode's past "
-                "return; dynamics='simulator' cannot know it (use mode='last', the paper's, or 'dense')"
-            )
-        if env_mode is not None:
-            given = kwargs.setdefault("sparse_mode", env_mode)
-            if given != env_mode:
-                raise ValueError(
-                    f"dynamics_kwargs: sparse_mode={given!r}, but the env pays its reward with SparseReward(mode={env_mode!r})"
-                )
-        model = SimulatorModel(self.env_id, self.action_space, self.device, **kwargs)  # type: ignore[arg-type]
-        if env_mode not in (None, "dense") and not model.decoder.sparse:
-            raise ValueError(
-                f"env: wrapped in SparseReward(mode={env_mode!r}), but env_id={self.env_id!r} is a dense id, so the "
-                "simulator would plan on dense rewards: pass the sparse id as env_id (e.g. 'SparseHopper-v5')"
-            )
-        if self.env is not None:
-            model.check_env(self.env)
-        return model
 
     # ------------------------------------------------------------------ acting
     def _nets(self) -> tuple[Any, Any]:
@@ -631,28 +557,23 @@ class VSMBRL(SAC):
     ) -> tuple[np.ndarray, np.ndarray]:
         # Only the action that drives a training rollout marks the plan for D1; evaluation calls do not.
         self._collecting = True
-        self._offer_env_states(learning_starts)
+        model = self.dynamics_model
+        if model is not None and self.env is not None and self._last_obs is not None and self.num_timesteps >= learning_starts:
+            # SAC's _sample_action plans for _last_obs: a model that reads the training envs' own state (the exact
+            # simulator's MjData) starts the rollout from it. The two match: after an episode end _last_obs is the
+            # reset observation and the VecEnv has already reset the env.
+            model.plan_next_from_env(self.env, self._last_obs)
         try:
             return super()._sample_action(learning_starts, action_noise, n_envs)
         finally:
             self._collecting = False
 
-    def _offer_env_states(self, learning_starts: int) -> None:
-        """Hook of the exact simulator: hand it the training envs' own MuJoCo states before SAC's ``_sample_action``
-        plans for ``self._last_obs``, so a training rollout starts from the true state rather than one decoded from
-        the observation. The two match: after an episode end ``_last_obs`` is the reset observation and the VecEnv
-        has already reset the env's ``MjData``."""
-        offer = getattr(self.dynamics_model, "plan_next_from_env", None)
-        if offer is not None and self.env is not None and self._last_obs is not None and self.num_timesteps >= learning_starts:
-            offer(self.env, self._last_obs)
-
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         """SB3's ``set_env``, once the on-board model has accepted the env (the exact simulator refuses envs it does
         not copy, VecNormalize included)."""
         env = self._wrap_env(env, self.verbose)
-        check = getattr(self.dynamics_model, "check_env", None)
-        if check is not None:
-            check(env)
+        if self.dynamics_model is not None:
+            self.dynamics_model.check_env(env)
         super().set_env(env, force_reset)
 
     def _on_step(self) -> None:
