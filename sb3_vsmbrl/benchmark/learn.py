@@ -183,10 +183,8 @@ PRESETS: dict[str, Preset] = {
         ensemble_overrides=dict(n_members=3, n_elites=2, hidden_size=32, n_layers=2, max_epochs=2, batch_size=64),
         description="harness check: one sparse env, 160 steps, tiny networks, N=2, H=2 (seconds per run)",
     ),
-    # The paper's settings at budgets a 2-core CPU machine gets through in a few hours: with both cores busy a
-    # VSMBRL run makes about 15-20 env steps/s and SAC about 55 (docs/benchmarks.md). Measured at d4a2adb on 2
-    # workers: the three pendulum envs 96.5 min (simulator) and about 80 (ensemble), Hopper 62-74 min per seed,
-    # Cassie 25-27 min per seed; the whole preset about 6 hours.
+    # The paper's settings at budgets a 2-core CPU machine gets through in a few hours (docs/benchmarks.md has the
+    # measured time of each env).
     "cpu": Preset(
         name="cpu",
         envs=(
@@ -195,7 +193,7 @@ PRESETS: dict[str, Preset] = {
             EnvBudget("SparseInvertedDoublePendulum-v5", 10_000, 1_000),
             EnvBudget("Hopper-v5", 20_000, 2_000),
             # The paper's Cassie experiment (N = 3, H = 3 from the YAML) at a taste of its budget: a Cassie step is 60
-            # MuJoCo steps, so VSMBRL makes about 10-13 env steps/s here (docs/cassie.md).
+            # MuJoCo steps, so it is the slowest env per step (docs/cassie.md).
             EnvBudget("CassieWalk-v0", 5_000, 1_000),
         ),
         seeds=(0, 1),

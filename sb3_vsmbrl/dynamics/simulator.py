@@ -419,7 +419,7 @@ class SimulatorModel(OnboardModel):
         # MuJoCo handles do not travel; the constructor arguments rebuild everything on the other side.
         return (SimulatorModel, (self.env_id, self.action_space, self.device, self.sparse_mode, self.n_threads))
 
-    #: Rows kept in the MjData pool whatever the batch (one MjData is about 0.4 MB for the built-in envs).
+    #: Rows kept in the MjData pool whatever the batch (each MjData holds a full copy of the env's simulation memory).
     POOL_KEEP = 64
 
     def _datas(self, n: int) -> list[mujoco.MjData]:
