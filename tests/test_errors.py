@@ -37,6 +37,10 @@ def test_bad_spaces():
     )
     with pytest.raises(ValueError, match="observation space"):
         VSMBRL("MlpPolicy", dict_env)
+    # Only flat observations can be planned on: SAC's image and Dict policies are not offered.
+    for policy in ("CnnPolicy", "MultiInputPolicy"):
+        with pytest.raises(ValueError, match=f"Policy {policy} unknown"):
+            VSMBRL(policy, "Pendulum-v1")
 
 
 class NaNModel(OnboardModel):

@@ -26,7 +26,7 @@ from sb3_vsmbrl.optim import fused_adam_supported
 from sb3_vsmbrl.planning import Plan, PolicyFn, ValueFn, shoot
 from sb3_vsmbrl.scoring import SCORERS, Scorer, get_scorer
 from sb3_vsmbrl.vsmbrl.nets import FastActor, FastCritics
-from sb3_vsmbrl.vsmbrl.policies import CnnPolicy, MlpPolicy, MultiInputPolicy
+from sb3_vsmbrl.vsmbrl.policies import MlpPolicy
 
 SelfVSMBRL = TypeVar("SelfVSMBRL", bound="VSMBRL")
 
@@ -154,11 +154,8 @@ class VSMBRL(SAC):
         :class:`sb3_vsmbrl.dynamics.ensemble.EnsembleDynamics`)
     """
 
-    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
-        "MlpPolicy": MlpPolicy,
-        "CnnPolicy": CnnPolicy,
-        "MultiInputPolicy": MultiInputPolicy,
-    }
+    # Flat Box observations only (_check_spaces), so SAC's CnnPolicy and MultiInputPolicy have nothing to plan on.
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy}
 
     def __init__(
         self,
