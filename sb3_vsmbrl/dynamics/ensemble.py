@@ -15,6 +15,7 @@ import torch as th
 from torch import nn
 from torch.nn import functional as F
 
+from sb3_vsmbrl.cache import VersionCache
 from sb3_vsmbrl.dynamics.base import ModelStep, OnboardModel
 from sb3_vsmbrl.envs.termination import TerminationFn
 from sb3_vsmbrl.optim import fused_adam_supported
@@ -74,7 +75,7 @@ class ProbabilisticEnsemble(nn.Module):
         self.register_buffer("out_std", th.ones(out_dim))
         self.register_buffer("elites", th.arange(n_elites))
         self.register_buffer("n_fits", th.zeros((), dtype=th.long))
-        self._elite_cache: tuple[tuple[int, ...], tuple[list[tuple[th.Tensor, th.Tensor]], th.Tensor]] | None = None
+        self._elite_cache: VersionCache[tuple[list[tuple[th.Tensor, th.Tensor]], th.Tensor]] = VersionCache()
 
     def forward(self, x: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """(E, M, D) raw inputs -> mean, log-variance, each (E, M, O), in normalised output units."""
@@ -85,26 +86,26 @@ class ProbabilisticEnsemble(nn.Module):
         in: the first layer takes raw inputs and the head's mean half gives raw outputs. Also the (O,) output scale,
         which the (normalised) standard deviation still needs.
 
-        Copied once per weight change: tensor version counters move on every in-place write (optimizer steps,
-        ``load_state_dict``, the normalisers and the elite choice of a fit), so the copy is rebuilt exactly when
-        something it depends on changed.
+        Copied once per weight change (:class:`sb3_vsmbrl.cache.VersionCache`): tensor version counters move on
+        every in-place write (optimizer steps, ``load_state_dict``, the normalisers and the elite choice of a fit),
+        so the copy is rebuilt exactly when something it depends on changed.
         """
         layers = (*self.hidden, self.head)
         norms = (self.elites, self.in_mean, self.in_std, self.out_mean, self.out_std)
-        key = tuple(t._version for t in (*norms, *(p for layer in layers for p in (layer.weight, layer.bias))))
-        if self._elite_cache is None or self._elite_cache[0] != key:
-            with th.inference_mode(False), th.no_grad():
-                copies = [(layer.weight[self.elites].clone(), layer.bias[self.elites].clone()) for layer in layers]
-                # x_norm @ W + b = x @ (W / std[:, None]) + (b - (mean / std) @ W)
-                w0, b0 = copies[0]
-                copies[0] = (w0 / self.in_std[:, None], b0 - ((self.in_mean / self.in_std) @ w0).unsqueeze(1))
-                # the mean half of the head, scaled back to raw units: y = y_norm * out_std + out_mean
-                wh, bh = copies[-1]
-                out_dim = self.out_std.shape[0]
-                wh[..., :out_dim] *= self.out_std
-                bh[..., :out_dim] = bh[..., :out_dim] * self.out_std + self.out_mean
-            self._elite_cache = (key, (copies, self.out_std.clone()))
-        return self._elite_cache[1]
+
+        def build() -> tuple[list[tuple[th.Tensor, th.Tensor]], th.Tensor]:
+            copies = [(layer.weight[self.elites].clone(), layer.bias[self.elites].clone()) for layer in layers]
+            # x_norm @ W + b = x @ (W / std[:, None]) + (b - (mean / std) @ W)
+            w0, b0 = copies[0]
+            copies[0] = (w0 / self.in_std[:, None], b0 - ((self.in_mean / self.in_std) @ w0).unsqueeze(1))
+            # the mean half of the head, scaled back to raw units: y = y_norm * out_std + out_mean
+            wh, bh = copies[-1]
+            out_dim = self.out_std.shape[0]
+            wh[..., :out_dim] *= self.out_std
+            bh[..., :out_dim] = bh[..., :out_dim] * self.out_std + self.out_mean
+            return copies, self.out_std.clone()
+
+        return self._elite_cache.get((*norms, *(p for layer in layers for p in (layer.weight, layer.bias))), build)
 
     def _bound_logvar(self, logvar: th.Tensor) -> th.Tensor:
         logvar = self.max_logvar - F.softplus(self.max_logvar - logvar)
@@ -136,7 +137,15 @@ class ProbabilisticEnsemble(nn.Module):
         per = M // G
         pick = (0.5 * (1.0 + th.erf(noise[:, 0] / math.sqrt(2.0))) * K).long().clamp_(0, K - 1)  # (G,) elite slot
         layers, out_std = self._elite_layers()
-        if G <= K:
+        if G == 1 and x.device.type == "cpu":
+            # One draw for every row (common noise, one env): index the elite's weights as views, plain matmuls.
+            # (Reading the index is free on the CPU; on an accelerator the gather below avoids a sync.)
+            k = int(pick[0])
+            h = x
+            for weight, bias in layers[:-1]:
+                h = F.silu(th.addmm(bias[k], h, weight[k]))
+            head = th.addmm(layers[-1][1][k], h, layers[-1][0][k])  # (M, 2 O)
+        elif G <= K:
             # Each group runs its own elite on its own rows: one batched matmul over G gathered weight sets.
             h = x.view(G, per, -1)  # (G, per, D)
             for weight, bias in layers[:-1]:
@@ -342,7 +351,7 @@ class EnsembleDynamics(OnboardModel):
             model.n_fits += 1
             val_nll = self._nll(x_hold.unsqueeze(0).expand(E, -1, -1), y_hold.unsqueeze(0).expand(E, -1, -1))
         # Fused Adam writes the weights without moving their version counters: drop the sampling copy explicitly.
-        model._elite_cache = None
+        model._elite_cache.invalidate()
         self.last_losses = {
             "train_loss": train_loss,
             "val_loss": float(val_nll[model.elites].mean()),
