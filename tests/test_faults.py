@@ -100,7 +100,7 @@ def test_nan_model_weights_fall_back_and_keep_d1_clean(tiny):
     model = VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, **{**tiny, "model_train_freq": 10**6}).learn(150)
     assert model.dynamics_model.ready()
     _poison(model.dynamics_model.ensemble)
-    model.dynamics_model.ensemble._elite_cache = None
+    model.dynamics_model.ensemble._elite_cache.invalidate()
     size = model.imagined_buffer.size()
     with pytest.warns(UserWarning, match="policy's own action"):
         model.learn(40, reset_num_timesteps=False)

@@ -7,15 +7,17 @@ while the matmuls themselves cost less. These functions compute exactly what ``A
 - the actor's ``mu`` and ``log_std`` heads run as one matmul;
 - the critics' layers are stacked, (C, in, out), and all C critics run in one batched matmul per layer.
 
-The stacked copies are rebuilt only when a weight changed (see ``_VersionCache``), so evaluation reuses them and
-training pays one copy per update. The caller rebuilds these objects when the networks or their optimizers are
-replaced. Any other architecture (custom features extractors, images, gSDE, unknown activations) raises TypeError
-here and the caller uses the modules themselves.
+The stacked copies are rebuilt only when a weight changed (:class:`sb3_vsmbrl.cache.VersionCache`, with the
+optimizer's steps counted), so evaluation reuses them and training pays one copy per update. :class:`PlannerNets`
+builds these objects for an agent's actor and critic and again when the networks or their optimizers are replaced.
+Any other architecture (custom features extractors, images, gSDE, unknown activations) raises TypeError here and
+:class:`PlannerNets` uses the modules themselves.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import torch as th
 from stable_baselines3.common.policies import ContinuousCritic
@@ -23,6 +25,8 @@ from stable_baselines3.common.torch_layers import FlattenExtractor
 from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN, Actor
 from torch import nn
 from torch.nn import functional as F
+
+from sb3_vsmbrl.cache import VersionCache
 
 ACTIVATIONS: dict[type[nn.Module], Callable[[th.Tensor], th.Tensor]] = {
     nn.ReLU: F.relu,
@@ -52,37 +56,6 @@ def _mlp_layers(net: nn.Module) -> Layers | None:
     return layers
 
 
-class _VersionCache:
-    """Tensors derived from parameters, recomputed when any of them was written in place.
-
-    Version counters move on ordinary in-place writes (``load_state_dict``, Polyak updates, foreach/for-loop
-    optimizers); Adam's fused kernel writes without moving them, so every optimizer step also counts, through a
-    post-step hook on the optimizer that owns the parameters.
-    """
-
-    def __init__(self, params: list[th.Tensor], optimizer: th.optim.Optimizer, build: Callable[[], list[th.Tensor]]) -> None:
-        self.params, self.build = params, build
-        self.steps = 0
-        self.hook = optimizer.register_step_post_hook(self._count_step)
-        self.key: tuple[int, ...] | None = None
-        self.value: list[th.Tensor] = []
-
-    def close(self) -> None:
-        """Stop counting the optimizer's steps (the owner replaced the networks or the optimizer)."""
-        self.hook.remove()
-
-    def _count_step(self, *_: object) -> None:
-        self.steps += 1
-
-    def get(self) -> list[th.Tensor]:
-        key = (self.steps, *(p._version for p in self.params))
-        if key != self.key:
-            with th.inference_mode(False), th.no_grad():
-                self.value = self.build()
-            self.key = key
-        return self.value
-
-
 class FastActor:
     """(M, S) -> (mean, log_std), each (M, A): ``Actor.get_action_dist_params`` for MLP actors."""
 
@@ -97,22 +70,23 @@ class FastActor:
         ):
             raise TypeError("not an MLP actor")
         self.layers: Layers = layers
-        mu, log_std = actor.mu, actor.log_std
-        self.heads: _VersionCache = _VersionCache(
-            [mu.weight, mu.bias, log_std.weight, log_std.bias],
-            actor.optimizer,
-            lambda: [th.cat([mu.weight, log_std.weight]), th.cat([mu.bias, log_std.bias])],
-        )
+        self.mu: nn.Linear = actor.mu
+        self.log_std: nn.Linear = actor.log_std  # type: ignore[assignment]  # an nn.Linear, checked above
+        self.head_params: list[th.Tensor] = [self.mu.weight, self.mu.bias, self.log_std.weight, self.log_std.bias]
+        self.heads: VersionCache[list[th.Tensor]] = VersionCache(actor.optimizer)
 
     def close(self) -> None:
         self.heads.close()
+
+    def _stack_heads(self) -> list[th.Tensor]:
+        return [th.cat([self.mu.weight, self.log_std.weight]), th.cat([self.mu.bias, self.log_std.bias])]
 
     def __call__(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         h = obs if obs.dtype == th.float32 else obs.float()
         for linear, act in self.layers:
             h = F.linear(h, linear.weight, linear.bias)
             h = act(h) if act is not None else h
-        weight, bias = self.heads.get()
+        weight, bias = self.heads.get(self.head_params, self._stack_heads)
         mean, log_std = F.linear(h, weight, bias).chunk(2, dim=-1)
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
@@ -133,7 +107,7 @@ class FastCritics:
             raise TypeError("critics of different shapes")
         self.acts = [act for _, act in nets[0]]
         linears = [[lin for lin, _ in n] for n in nets]
-        params = [p for net in linears for lin in net for p in (lin.weight, lin.bias)]
+        self.params = [p for net in linears for lin in net for p in (lin.weight, lin.bias)]
 
         def build() -> list[th.Tensor]:
             out = []
@@ -142,7 +116,8 @@ class FastCritics:
                 out.append(th.stack([net[depth].bias for net in linears]).unsqueeze(1))  # (C, 1, out)
             return out
 
-        self.stacked = _VersionCache(params, critic.optimizer, build)
+        self.build = build
+        self.stacked: VersionCache[list[th.Tensor]] = VersionCache(critic.optimizer)
         self.n_critics = len(nets)
 
     def close(self) -> None:
@@ -151,8 +126,44 @@ class FastCritics:
     def __call__(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
         x = th.cat([obs if obs.dtype == th.float32 else obs.float(), actions], dim=1)  # (M, S + A)
         h = x.expand(self.n_critics, *x.shape)  # (C, M, S + A)
-        stacked = self.stacked.get()
+        stacked = self.stacked.get(self.params, self.build)
         for depth, act in enumerate(self.acts):
             h = th.baddbmm(stacked[2 * depth + 1], h, stacked[2 * depth])
             h = act(h) if act is not None else h
         return h.squeeze(-1)  # (C, M)
+
+
+class PlannerNets:
+    """The planner's forward passes of an agent's actor and critic: :class:`FastActor` and :class:`FastCritics` for
+    SB3's MLPs, the modules themselves otherwise. Built on the first :meth:`get` and again whenever the actor, the
+    critic or one of their optimizers is another object (``load``, ``set_parameters`` with new optimizers ...).
+    """
+
+    def __init__(self) -> None:
+        self._owners: tuple[Any, ...] = ()
+        self._fns: tuple[Any, Any] | None = None
+
+    def get(self, actor: Actor, critic: ContinuousCritic) -> tuple[Any, Any]:
+        """:return: ``actor_fn`` (M, S) -> mean, log_std (M, A) and ``critics_fn`` (M, S), (M, A) -> (C, M)"""
+        owners = (actor, critic, actor.optimizer, critic.optimizer)
+        if self._fns is None or any(a is not b for a, b in zip(self._owners, owners, strict=True)):
+            self.close()
+            actor_fn: Any
+            critics_fn: Any
+            try:
+                actor_fn = FastActor(actor)
+            except TypeError:
+                actor_fn = lambda obs: actor.get_action_dist_params(obs)[:2]  # noqa: E731
+            try:
+                critics_fn = FastCritics(critic)
+            except TypeError:
+                critics_fn = lambda obs, actions: th.cat(critic(obs, actions), dim=1).t()  # noqa: E731
+            self._owners, self._fns = owners, (actor_fn, critics_fn)
+        return self._fns
+
+    def close(self) -> None:
+        """Stop the fast passes' optimizer hooks (the networks are being replaced)."""
+        for fn in self._fns or ():
+            if isinstance(fn, (FastActor, FastCritics)):
+                fn.close()
+        self._fns = None

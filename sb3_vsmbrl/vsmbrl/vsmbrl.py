@@ -25,7 +25,7 @@ from sb3_vsmbrl.envs.termination import TerminationFn, get_termination_fn, nonde
 from sb3_vsmbrl.optim import fused_adam_supported
 from sb3_vsmbrl.planning import Plan, PolicyFn, ValueFn, shoot
 from sb3_vsmbrl.scoring import SCORERS, Scorer, get_scorer
-from sb3_vsmbrl.vsmbrl.nets import FastActor, FastCritics
+from sb3_vsmbrl.vsmbrl.nets import PlannerNets
 from sb3_vsmbrl.vsmbrl.policies import MlpPolicy
 
 SelfVSMBRL = TypeVar("SelfVSMBRL", bound="VSMBRL")
@@ -327,7 +327,7 @@ class VSMBRL(SAC):
         stats = {"calls": 0, "invalid_candidates": 0, "fallbacks": 0, "deterministic_plans": 0, "mean_overridden": 0}
         # (a zip saved before a counter existed gets it at 0)
         self.plan_stats: dict[str, int] = {**stats, **getattr(self, "plan_stats", {})}
-        self._fast_nets: tuple[Any, ...] | None = None
+        self._fast_nets = PlannerNets()
         self._latest: dict[str, float] = {}
 
     def _fuse_adam(self) -> None:
@@ -369,28 +369,12 @@ class VSMBRL(SAC):
 
     # ------------------------------------------------------------------ acting
     def _nets(self) -> tuple[Any, Any]:
-        """The planner's forward passes: plain-tensor ones for SB3's MLP actor and critics, the modules otherwise.
+        """The planner's forward passes (:class:`sb3_vsmbrl.vsmbrl.nets.PlannerNets`): plain-tensor ones for SB3's MLP
+        actor and critics, the modules otherwise.
 
         :return: ``actor_fn`` (M, S) -> mean, log_std (M, A) and ``critics_fn`` (M, S), (M, A) -> (C, M)
         """
-        actor, critic = self.actor, self.critic
-        owners = (actor, critic, actor.optimizer, critic.optimizer)
-        if self._fast_nets is None or any(a is not b for a, b in zip(self._fast_nets[:4], owners, strict=True)):
-            for old in self._fast_nets[4:] if self._fast_nets is not None else ():
-                if isinstance(old, (FastActor, FastCritics)):
-                    old.close()
-            actor_fn: Any
-            critics_fn: Any
-            try:
-                actor_fn = FastActor(actor)
-            except TypeError:
-                actor_fn = lambda obs: actor.get_action_dist_params(obs)[:2]  # noqa: E731
-            try:
-                critics_fn = FastCritics(critic)
-            except TypeError:
-                critics_fn = lambda obs, actions: th.cat(critic(obs, actions), dim=1).t()  # noqa: E731
-            self._fast_nets = (*owners, actor_fn, critics_fn)
-        return self._fast_nets[4], self._fast_nets[5]
+        return self._fast_nets.get(self.actor, self.critic)
 
     def _planner_fns(self) -> tuple[PolicyFn, ValueFn]:
         """The planner's policy and value functions, resolved once per :meth:`plan` call (not per horizon step).
