@@ -4,6 +4,47 @@ Only flat ``Box`` observations can be planned on (the on-board models step vecto
 ``MultiInputPolicy`` are not offered: flatten image or ``Dict`` observations with a wrapper.
 """
 
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import PyTorchObs
 from stable_baselines3.sac.policies import MlpPolicy, SACPolicy
 
-__all__ = ["MlpPolicy", "SACPolicy"]
+__all__ = ["MlpPolicy", "PlannerPolicy", "SACPolicy"]
+
+
+class PlannerPolicy(BasePolicy):
+    """SB3's ``BasePolicy.predict`` around the planner: not a policy to train, but the way ``VSMBRL.predict`` hands
+    its observations and planned actions through exactly the conversions SB3 applies to SAC's own policy (eval mode,
+    observation to tensor on the policy's device, squashed actions rescaled to the action space, the batch dimension
+    dropped for a single observation); only ``_predict`` differs.
+
+    :param policy: the agent's SAC policy (a submodule here: device and training mode are its own)
+    :param plan: (B, S) observations and ``deterministic`` -> (B, A) planned actions in [-1, 1]
+    """
+
+    def __init__(self, policy: BasePolicy, plan: Callable[[th.Tensor, bool], th.Tensor]) -> None:
+        super().__init__(policy.observation_space, policy.action_space, squash_output=True)
+        self.policy = policy
+        self._plan = plan
+
+    def set_training_mode(self, mode: bool) -> None:
+        self.policy.set_training_mode(mode)
+        self.training = mode
+
+    def forward(self, obs: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        return self._predict(obs, deterministic)
+
+    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        assert isinstance(observation, th.Tensor)  # Box observations only, checked at construction
+        return self._plan(observation, deterministic)
+
+    def unscale_action(self, scaled_action: np.ndarray) -> np.ndarray:
+        # A tanh action of exactly +-1 may land an ulp outside the bounds once rescaled: keep it inside.
+        assert isinstance(self.action_space, spaces.Box)
+        return np.clip(super().unscale_action(scaled_action), self.action_space.low, self.action_space.high)

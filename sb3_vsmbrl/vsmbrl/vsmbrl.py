@@ -24,9 +24,10 @@ from sb3_vsmbrl.dynamics.base import OnboardModel, check_kwargs
 from sb3_vsmbrl.envs.termination import TerminationFn, get_termination_fn, nondefault_kwargs
 from sb3_vsmbrl.optim import fused_adam_supported
 from sb3_vsmbrl.planning import Plan, PolicyFn, ValueFn, shoot
-from sb3_vsmbrl.scoring import SCORERS, Scorer, get_scorer
+from sb3_vsmbrl.scoring import Scorer, get_scorer
+from sb3_vsmbrl.vsmbrl.diagnostics import PLAN_STATS, count_plan, log_plan
 from sb3_vsmbrl.vsmbrl.nets import PlannerNets
-from sb3_vsmbrl.vsmbrl.policies import MlpPolicy
+from sb3_vsmbrl.vsmbrl.policies import MlpPolicy, PlannerPolicy
 
 SelfVSMBRL = TypeVar("SelfVSMBRL", bound="VSMBRL")
 
@@ -324,10 +325,10 @@ class VSMBRL(SAC):
         self._first_model_fit: int | None = getattr(self, "_first_model_fit", None)
         self._announced_ready: bool | None = None
         self._warned_fallback = False
-        stats = {"calls": 0, "invalid_candidates": 0, "fallbacks": 0, "deterministic_plans": 0, "mean_overridden": 0}
         # (a zip saved before a counter existed gets it at 0)
-        self.plan_stats: dict[str, int] = {**stats, **getattr(self, "plan_stats", {})}
+        self.plan_stats: dict[str, int] = {**dict.fromkeys(PLAN_STATS, 0), **getattr(self, "plan_stats", {})}
         self._fast_nets = PlannerNets()
+        self._planner_policy = PlannerPolicy(self.policy, self._planned_actions)
         self._latest: dict[str, float] = {}
 
     def _fuse_adam(self) -> None:
@@ -469,28 +470,34 @@ class VSMBRL(SAC):
                 self._announce(False)
                 self.logger.record("planner/active", 0.0)
             actions, state = self.policy.predict(observation, state, episode_start, deterministic)
-            return _finite_actions(actions), state
-        if self.policy.training:
-            self.policy.set_training_mode(False)
-        obs_tensor, vectorized = self.policy.obs_to_tensor(observation)
-        assert isinstance(obs_tensor, th.Tensor)  # Box observations only, checked at construction
+        else:
+            # SB3's own predict converts observations and actions, with the planner in place of the actor.
+            if self._planner_policy.policy is not self.policy:
+                self._planner_policy = PlannerPolicy(self.policy, self._planned_actions)
+            actions, state = self._planner_policy.predict(observation, state, episode_start, deterministic)
+        return _finite_actions(actions), state
+
+    def _planned_actions(self, obs: th.Tensor, deterministic: bool) -> th.Tensor:
+        """(B, S) observations on ``self.device`` -> (B, A) planned actions in [-1, 1]; a training rollout's plan
+        also feeds D1 and the logger."""
         start = time.perf_counter()
         with th.inference_mode():
-            plan = self.plan(obs_tensor, deterministic)
+            plan = self.plan(obs, deterministic)
             if self._collecting:
                 self._store_imagined(plan)
         elapsed = time.perf_counter() - start
-        self._count(plan, deterministic)
+        if count_plan(self.plan_stats, plan, deterministic) and not self._warned_fallback:
+            self._warned_fallback = True
+            warnings.warn(
+                "VSMBRL: every candidate of a plan scored -inf or NaN (non-finite model outputs, Q-values or scores), "
+                "so the policy's own action was used; this is counted in planner/fallbacks and warned only once",
+                stacklevel=5,
+            )
         if self._collecting:
             self._announce(True)
-            self._log_plan(plan, elapsed)
-        shape = self.action_space.shape
-        assert shape is not None
-        actions = _finite_actions(plan.actions.cpu().numpy().reshape((-1, *shape)))
-        actions = np.clip(self.policy.unscale_action(actions), self.action_space.low, self.action_space.high)  # type: ignore[attr-defined]
-        if not vectorized:
-            actions = actions.squeeze(axis=0)
-        return actions, state
+            assert self.dynamics_model is not None
+            log_plan(self.logger, plan, elapsed, self.gamma, self.plan_stats, self.dynamics_model.diagnostics())
+        return plan.actions
 
     def _store_imagined(self, plan: Plan) -> None:
         """Every live, finite imagined transition of the plan goes to D1."""
@@ -498,39 +505,6 @@ class VSMBRL(SAC):
         ok = r.ok.reshape(-1)  # (H+1 * B * N,)
         flat = [x.reshape(ok.shape[0], -1)[ok] for x in (r.obs, r.actions, r.next_obs, r.rewards, r.terminated)]
         self.imagined_buffer.add(flat[0], flat[1], flat[2], flat[3].squeeze(1), flat[4].squeeze(1))
-
-    def _count(self, plan: Plan, deterministic: bool) -> None:
-        self.plan_stats["calls"] += 1
-        if deterministic:
-            # How often the planner overrides the policy's own (mean) action, candidate 0 of a deterministic plan.
-            self.plan_stats["deterministic_plans"] += int(plan.best.shape[0])
-            self.plan_stats["mean_overridden"] += int((plan.best != 0).sum())
-        self.plan_stats["invalid_candidates"] += int((~plan.valid).sum())
-        fallbacks = int(plan.fallback.sum())
-        self.plan_stats["fallbacks"] += fallbacks
-        if fallbacks and not self._warned_fallback:
-            self._warned_fallback = True
-            warnings.warn(
-                "VSMBRL: every candidate of a plan scored -inf or NaN (non-finite model outputs, Q-values or scores), "
-                "so the policy's own action was used; this is counted in planner/fallbacks and warned only once",
-                stacklevel=3,
-            )
-
-    def _log_plan(self, plan: Plan, elapsed: float) -> None:
-        log = self.logger
-        log.record("planner/active", 1.0)
-        log.record_mean("planner/time_ms", 1e3 * elapsed)
-        finite = plan.scores[plan.valid]
-        if finite.numel() > 0:
-            log.record_mean("planner/score_mean", float(finite.mean()))
-            log.record_mean("planner/score_std", float(finite.std(unbiased=False)))
-        log.record_mean("planner/action_gap", float((plan.actions - plan.policy_mean).norm(dim=1).mean()))
-        for key, value in scorer_disagreement(plan, self.gamma).items():
-            log.record_mean(f"planner/disagree_{key}", value)
-        for key, value in self.plan_stats.items():
-            log.record(f"planner/{key}", value)
-        for key, value in self.dynamics_model.diagnostics().items():  # type: ignore[union-attr]
-            log.record(f"dynamics/{key}", value)
 
     # ------------------------------------------------------------------ learning
     def _sample_action(
@@ -683,6 +657,7 @@ class VSMBRL(SAC):
             "_collecting",
             "_announced_ready",
             "_fast_nets",
+            "_planner_policy",
             "_warned_fallback",
             "_latest",
         ]
@@ -735,13 +710,3 @@ def _check_is_vsmbrl_zip(path: Any) -> None:
             f"path: {path} is not a VSMBRL model (it has no planner settings; saved by another SB3 algorithm"
             f"{', e.g. SAC' if policy else ''}): load it with that algorithm's load()"
         )
-
-
-def scorer_disagreement(plan: Plan, gamma: float) -> dict[str, float]:
-    """Share of envs where two of the built-in scorers would pick different candidates on the same rollouts."""
-    r = plan.rollout
-    args = (r.rewards.permute(1, 2, 0), r.q_values.permute(1, 2, 0), r.alive.permute(1, 2, 0), gamma)
-    neg_inf = th.full_like(plan.scores, -th.inf)
-    picks = {name: th.where(plan.valid, fn(*args), neg_inf).argmax(dim=1) for name, fn in SCORERS.items()}
-    names = list(SCORERS)
-    return {f"{a}_vs_{b}": float((picks[a] != picks[b]).float().mean()) for i, a in enumerate(names) for b in names[i + 1 :]}

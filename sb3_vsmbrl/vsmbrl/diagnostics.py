@@ -1,0 +1,61 @@
+"""What VSMBRL counts and logs about its plans: the ``plan_stats`` counters and the ``planner/`` and ``dynamics/``
+entries of SB3's logger, recorded for training rollouts.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch as th
+
+from sb3_vsmbrl.planning import Plan
+from sb3_vsmbrl.scoring import SCORERS
+
+#: The counters of ``VSMBRL.plan_stats``, all 0 at the start (a zip saved before a counter existed gets it at 0).
+PLAN_STATS = ("calls", "invalid_candidates", "fallbacks", "deterministic_plans", "mean_overridden")
+
+
+def count_plan(stats: dict[str, int], plan: Plan, deterministic: bool) -> int:
+    """Add one plan to the counters ``stats``.
+
+    :return: the plan's fallbacks (envs where no candidate was finite and the policy's own action was used)
+    """
+    stats["calls"] += 1
+    if deterministic:
+        # How often the planner overrides the policy's own (mean) action, candidate 0 of a deterministic plan.
+        stats["deterministic_plans"] += int(plan.best.shape[0])
+        stats["mean_overridden"] += int((plan.best != 0).sum())
+    stats["invalid_candidates"] += int((~plan.valid).sum())
+    fallbacks = int(plan.fallback.sum())
+    stats["fallbacks"] += fallbacks
+    return fallbacks
+
+
+def log_plan(
+    logger: Any, plan: Plan, elapsed: float, gamma: float, stats: dict[str, int], model_diagnostics: dict[str, float]
+) -> None:
+    """Record one training rollout's plan: its time, scores, distance from the policy's mean action and the
+    scorers' disagreement (averaged over the logging interval), the counters and the on-board model's diagnostics."""
+    logger.record("planner/active", 1.0)
+    logger.record_mean("planner/time_ms", 1e3 * elapsed)
+    finite = plan.scores[plan.valid]
+    if finite.numel() > 0:
+        logger.record_mean("planner/score_mean", float(finite.mean()))
+        logger.record_mean("planner/score_std", float(finite.std(unbiased=False)))
+    logger.record_mean("planner/action_gap", float((plan.actions - plan.policy_mean).norm(dim=1).mean()))
+    for key, value in scorer_disagreement(plan, gamma).items():
+        logger.record_mean(f"planner/disagree_{key}", value)
+    for key, value in stats.items():
+        logger.record(f"planner/{key}", value)
+    for key, value in model_diagnostics.items():
+        logger.record(f"dynamics/{key}", value)
+
+
+def scorer_disagreement(plan: Plan, gamma: float) -> dict[str, float]:
+    """Share of envs where two of the built-in scorers would pick different candidates on the same rollouts."""
+    r = plan.rollout
+    args = (r.rewards.permute(1, 2, 0), r.q_values.permute(1, 2, 0), r.alive.permute(1, 2, 0), gamma)
+    neg_inf = th.full_like(plan.scores, -th.inf)
+    picks = {name: th.where(plan.valid, fn(*args), neg_inf).argmax(dim=1) for name, fn in SCORERS.items()}
+    names = list(SCORERS)
+    return {f"{a}_vs_{b}": float((picks[a] != picks[b]).float().mean()) for i, a in enumerate(names) for b in names[i + 1 :]}
