@@ -45,11 +45,10 @@ from typing import Any, cast
 
 import yaml
 
+from sb3_vsmbrl.dynamics import DYNAMICS
 from sb3_vsmbrl.scoring import SCORERS
 
-#: On-board models of the comparison (``VSMBRL(dynamics=...)``).
-DYNAMICS = ("ensemble", "simulator")
-#: Scorings of the comparison, paper eq. 6 first.
+#: Scorings of the comparison, paper eq. 6 first (each with every on-board model of :data:`DYNAMICS`).
 SCORINGS = ("value_sum", "reward_value", "reward_sum")
 #: Every method of a sweep: the model-free baseline, then each scoring with each on-board model.
 METHODS: tuple[str, ...] = ("sac", *(f"{s}-{d}" for d in DYNAMICS for s in SCORINGS))

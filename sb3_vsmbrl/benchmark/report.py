@@ -53,7 +53,7 @@ from sb3_vsmbrl.benchmark.learn import (
 #: default of ``--paper-results``.
 PAPER_TABLE = Path(__file__).with_name("paper_table1.yml")
 #: Column order of the table: the baseline, then the scorings from the paper's baselines to its proposal.
-TABLE_SCORINGS = ("reward_sum", "reward_value", "value_sum")
+TABLE_SCORINGS = SCORINGS[::-1]
 NOT_FOUND = "n/a (not found)"
 #: Columns of ``summary.csv``.
 SUMMARY_FIELDS = (

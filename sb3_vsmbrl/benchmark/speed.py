@@ -26,11 +26,15 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_vsmbrl import VSMBRL
+from sb3_vsmbrl.benchmark.learn import load_hyperparams
 from sb3_vsmbrl.optim import fused_adam_supported
 
-PAPER: dict[str, Any] = dict(
-    batch_size=256, learning_rate=3e-4, gamma=0.99, tau=0.002, policy_kwargs=dict(net_arch=[256, 256])
-)
+#: The paper's SAC settings, as the packaged YAML gives them (its ``&paper`` anchor, Hopper-v5's entry).
+PAPER: dict[str, Any] = {
+    key: value
+    for key, value in load_hyperparams("vsmbrl", "Hopper-v5").items()
+    if key in ("batch_size", "learning_rate", "gamma", "tau", "policy_kwargs")
+}
 
 
 def _peak_rss_mib() -> float:
@@ -109,7 +113,7 @@ def _median_ms(fn: Any, repeats: int) -> float:
 def breakdown(model: VSMBRL, repeats: int) -> dict[str, float]:
     """Where one env step of a warmed-up VSMBRL goes, in ms: the parts timed one by one."""
     obs = np.asarray(model.env.reset())  # type: ignore[union-attr]
-    per_step = model.n_trajectories if model.imagined_updates_per_step is None else model.imagined_updates_per_step
+    per_step = model.n_imagined_updates(1)  # imagined critic updates per SAC update, as train() makes them now
     assert model.dynamics_model is not None
     parts = {
         "sac_update": _median_ms(lambda: SAC.train(model, 1, model.batch_size), repeats),
