@@ -40,17 +40,31 @@ def test_termination_matches_env(env_id):
 
 
 def test_ant_terminates_when_the_torso_leaves_its_range():
+    """The ant rarely falls under random actions, so its healthy range is checked on states put in place: the rule its
+    ``step`` applies to the state it ends in (``not is_healthy``) against the function, at and around both bounds
+    (healthy iff 0.2 <= z <= 1.0)."""
     env = gym.make("Ant-v5")
     env.reset(seed=0)
-    data = env.unwrapped.data
-    for z, expected in ((0.15, True), (0.55, False), (1.2, True)):
-        qpos, qvel = data.qpos.copy(), data.qvel.copy() * 0
+    ant = env.unwrapped
+    assert ant._terminate_when_unhealthy
+    fn = get_termination_fn("Ant-v5")
+    for z, expected in ((0.1, True), (0.2, False), (0.55, False), (1.0, False), (1.2, True)):
+        qpos = ant.data.qpos.copy()
         qpos[2] = z
-        env.unwrapped.set_state(qpos, qvel)
-        nxt, _, terminated, _, _ = env.step(np.zeros(env.action_space.shape))
-        fn = get_termination_fn("Ant-v5")
-        assert bool(fn(None, None, th.tensor(nxt[None], dtype=th.float32))[0]) == terminated
-        assert terminated == expected or abs(nxt[0] - z) > 0.05  # the torso may move a little in one step
+        ant.set_state(qpos, np.zeros_like(ant.data.qvel))
+        obs = ant._get_obs()
+        assert obs[0] == z and (not ant.is_healthy) == expected, z
+        assert bool(fn(None, None, th.tensor(obs[None], dtype=th.float64))[0]) == expected, z
+    # A non-finite state is unhealthy too.
+    qpos[3] = np.nan
+    ant.set_state(qpos, np.zeros_like(ant.data.qvel))
+    assert not ant.is_healthy and bool(fn(None, None, th.tensor(ant._get_obs()[None]))[0])
+    # And through a real step: the torso lifted above the range falls back by less than a centimetre, so it ends there.
+    qpos = ant.data.qpos.copy()
+    qpos[2:7] = [1.2, 1.0, 0.0, 0.0, 0.0]
+    ant.set_state(qpos, np.zeros_like(ant.data.qvel))
+    nxt, _, terminated, _, _ = env.step(np.zeros(env.action_space.shape))
+    assert nxt[0] > 1.0 and terminated and bool(fn(None, None, th.tensor(nxt[None], dtype=th.float32))[0])
 
 
 @pytest.mark.parametrize("env_id", ["HalfCheetah-v5", "Reacher-v5", "Pendulum-v1"])
@@ -58,7 +72,10 @@ def test_never_terminating_envs(env_id):
     assert get_termination_fn(env_id) is never_terminates
 
 
-def test_unknown_env_warns_and_sparse_prefix_maps_to_base():
+def test_unknown_env_warns_and_sparse_ids_map_to_their_base():
     with pytest.warns(UserWarning, match="termination_fn"):
         assert get_termination_fn("MyCustomEnv-v0") is never_terminates
     assert get_termination_fn("SparseHopper-v5") is get_termination_fn("Hopper-v5")
+    # The sparse ids are the registered ones (sb3_vsmbrl.envs.SPARSE_BASE_IDS), not any name with the prefix.
+    with pytest.warns(UserWarning, match="termination_fn"):
+        assert get_termination_fn("SparseWalker2d-v5") is never_terminates

@@ -15,6 +15,8 @@ from typing import Any
 import numpy as np
 import torch as th
 
+from sb3_vsmbrl.envs.sparse import base_env_id
+
 TerminationFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
 
 
@@ -85,15 +87,16 @@ def register_termination_fn(env_id: str, fn: TerminationFn) -> None:
 
 
 def get_termination_fn(env_id: str | None) -> TerminationFn:
-    """The termination function for ``env_id``; a ``Sparse`` prefix (reward-only variants) maps to the base id.
+    """The termination function for ``env_id``; a sparse id (a reward-only variant, see
+    :data:`sb3_vsmbrl.envs.sparse.SPARSE_BASE_IDS`) has its base id's.
 
     Unknown ids get :func:`never_terminates`, with a warning: pass ``termination_fn=`` to VSMBRL instead.
     """
     if env_id is not None:
         if env_id in TERMINATION_FNS:
             return TERMINATION_FNS[env_id]
-        if env_id.startswith("Sparse") and env_id[len("Sparse") :] in TERMINATION_FNS:
-            return TERMINATION_FNS[env_id[len("Sparse") :]]
+        if base_env_id(env_id) in TERMINATION_FNS:
+            return TERMINATION_FNS[base_env_id(env_id)]
     warnings.warn(
         f"No termination function is known for env id {env_id!r}: imagined rollouts will never terminate. "
         "Pass termination_fn=fn(obs, actions, next_obs) -> bool tensor to VSMBRL if the env has terminal states."
@@ -107,7 +110,7 @@ def nondefault_kwargs(env_id: str | None, kwargs: dict[str, object]) -> dict[str
     layout, the model file) from their defaults. Empty for ids without a built-in function."""
     if env_id is None:
         return {}
-    base = env_id[len("Sparse") :] if env_id.startswith("Sparse") and env_id not in TERMINATION_FNS else env_id
+    base = env_id if env_id in TERMINATION_FNS else base_env_id(env_id)
     if base not in TERMINATION_FNS or TERMINATION_FNS[base] is never_terminates:
         return {}
     import inspect
