@@ -50,6 +50,34 @@ def test_smoke_preset_end_to_end_then_resume(tmp_path, capsys):
         assert done["fingerprint"] == spec.fingerprint() and done["code"] == learn.code_fingerprint()
         if spec.algo == "vsmbrl":
             assert done["plan_stats"]["calls"] > 0  # the planner really ran during training
+        # Every episode, as SB3's EvalCallback stores them: one row per evaluation, the means are eval.csv's.
+        with np.load(out / spec.relpath / "evaluations.npz") as npz:
+            assert sorted(npz.files) == ["ep_lengths", "policy_results", "results", "timesteps"]
+            np.testing.assert_array_equal(npz["timesteps"], [int(r["timesteps"]) for r in rows])
+            assert npz["results"].shape == npz["ep_lengths"].shape == (len(rows), SMOKE.n_eval_episodes)
+            np.testing.assert_allclose(npz["results"].mean(axis=1), returns)
+            np.testing.assert_allclose(npz["ep_lengths"].mean(axis=1), lengths)
+            np.testing.assert_allclose(npz["policy_results"].mean(axis=1), policy)
+        diagnostics = out / spec.relpath / "diagnostics.csv"
+        assert diagnostics.exists() == (spec.algo == "vsmbrl")  # SAC has none
+        if spec.algo == "vsmbrl":
+            diag = _rows(diagnostics)
+            assert tuple(diag[0]) == learn.DIAGNOSTIC_FIELDS and [d["timesteps"] for d in diag] == [
+                r["timesteps"] for r in rows
+            ]
+            last = diag[-1]
+            # The last evaluation planned (every model is fitted by then), one plan per step of its episodes; only
+            # evaluations plan deterministically.
+            assert 0.0 <= float(last["override_share"]) <= 1.0
+            assert float(last["eval_plans"]) == lengths[-1] * SMOKE.n_eval_episodes
+            assert float(last["deterministic_plans"]) == sum(float(d["eval_plans"]) for d in diag)
+            assert float(last["critic_loss"]) > 0 and float(last["imagined_critic_loss"]) > 0
+            if spec.kwargs["dynamics"] == "ensemble":
+                # Before the first fit the model has no figures and the policy acts alone: empty cells, not zeros.
+                assert diag[0]["model_val_mse"] == diag[0]["override_share"] == "" and diag[0]["eval_plans"] == "0.0"
+                assert float(last["model_val_mse"]) > 0
+            else:
+                assert last["model_val_mse"] == ""  # the exact simulator is not fitted
     summary = _rows(out / "summary.csv")
     assert {r["method"] for r in summary} == set(METHODS)
     for row in summary:
@@ -62,6 +90,11 @@ def test_smoke_preset_end_to_end_then_resume(tmp_path, capsys):
     assert f"{learn.code_fingerprint()} ({len(specs)} runs)" in table and "different code" not in table
     png = out / "curves_SparseInvertedDoublePendulum-v5.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    diagnostics = (out / "diagnostics.md").read_text()
+    assert all(f"## {SMOKE.envs[0].env_id}, {m} (seeds: 2)" in diagnostics for m in METHODS if m != "sac")
+    assert ", sac (" not in diagnostics
+    zoo = sorted(p.relative_to(out / report.ZOO_DIR) for p in (out / report.ZOO_DIR).rglob("evaluations.npz"))
+    assert zoo == sorted(Path(s.method, f"{s.env_id}_{s.seed}", "evaluations.npz") for s in specs)
 
     # A restart finds every run finished and runs nothing.
     stamps = {s.relpath: (out / s.relpath / "eval.csv").stat().st_mtime_ns for s in specs}
@@ -211,8 +244,10 @@ def test_the_committed_cpu_sweep_rebuilds_its_table(tmp_path):
         (r["env_id"], r["method"], seed) for r in summary for seed in (0, 1)
     } and len(two_seeds) == 5 * 7 * 2
     assert all(learn.is_done(tmp_path / s.relpath, s) for s in recorded)  # every recorded fingerprint still matches
-    report.aggregate(tmp_path, two_seeds)
+    report.aggregate(tmp_path, two_seeds, iqm_reps=200)
     assert (tmp_path / "summary.csv").read_text() == (committed / "summary.csv").read_text()
+    # Runs of that code wrote neither diagnostics.csv nor evaluations.npz: no table or tree of them, and no error.
+    assert not (tmp_path / "diagnostics.md").exists() and not (tmp_path / report.ZOO_DIR).exists()
     rebuilt, before = _our_cells((tmp_path / "table.md").read_text()), _our_cells((committed / "table.md").read_text())
     assert len(rebuilt) == len(before) == 3 * 2 * (1 + 5) and rebuilt == before
     # The third seed's table: the two double pendulums, SAC and the simulator, seeds 0-2.
@@ -221,7 +256,7 @@ def test_the_committed_cpu_sweep_rebuilds_its_table(tmp_path):
     pendulums = ("InvertedDoublePendulum-v5", "SparseInvertedDoublePendulum-v5")
     specs = [s for s in recorded if s.env_id in pendulums and (s.method == "sac" or s.method.endswith("-simulator"))]
     assert len(specs) == 2 * 4 * 3
-    report.aggregate(three, specs)
+    report.aggregate(three, specs, iqm_reps=200)
     rebuilt = _our_cells((three / "table.md").read_text())
     assert rebuilt == _our_cells((committed / "table_double_pendulums_simulator_3_seeds.md").read_text()) and rebuilt
 
@@ -403,11 +438,13 @@ def test_a_stop_signal_ends_the_workers_and_leaves_runs_finished_or_redoable(tmp
     assert ran == [s for s in specs if s not in finished]
 
 
-def _finished_run(out, spec):
-    """A run folder as a finished run leaves it, written directly (no training)."""
+def _finished_run(out, spec, rows=None, **files):
+    """A run folder as a finished run leaves it, written directly (no training); ``files``: write_run's
+    ``diagnostics`` and ``evaluations``."""
     steps = range(0, spec.n_timesteps + 1, spec.eval_freq)
-    rows = [dict.fromkeys(learn.EVAL_FIELDS, 1.5) | {"timesteps": t} for t in steps]
-    learn.write_run(out / spec.relpath, rows, {"fingerprint": spec.fingerprint(), "spec": asdict(spec), "wall_time_s": 2.0})
+    rows = rows or [dict.fromkeys(learn.EVAL_FIELDS, 1.5) | {"timesteps": t} for t in steps]
+    done = {"fingerprint": spec.fingerprint(), "spec": asdict(spec), "wall_time_s": 2.0}
+    learn.write_run(out / spec.relpath, rows, done, **files)
 
 
 def _edit_csv(run_dir, edit):
@@ -561,3 +598,150 @@ def test_recorded_runs_aggregate_with_their_own_settings(tmp_path, capsys):
     ]
     with pytest.raises(SystemExit, match="--recorded goes with --aggregate-only or --list"):
         learn.main(["--preset", "smoke", "--out", str(out), "--recorded"])
+
+
+def _smoke_run(out, method, seed, returns, diagnostics=None):
+    """A finished smoke run (steps 0, 80, 160, two episodes each) whose episodes are ``returns[t] - 1`` and
+    ``returns[t] + 1``, its actor alone 1 below; with ``diagnostics`` ({column: three values}) for VSMBRL."""
+    spec = make_spec(SMOKE, SMOKE.envs[0], method, seed, variants={learn.split_variant(method)[1]: {"tau": 0.01}})
+    steps = [0, 80, 160]
+    episodes = [[r - 1.0, r + 1.0] for r in returns]
+    rows = [
+        dict.fromkeys(learn.EVAL_FIELDS, 1.0) | {"timesteps": t, "return_mean": r, "policy_return_mean": r - 1.0}
+        for t, r in zip(steps, returns, strict=True)
+    ]
+    evaluations = {
+        "timesteps": steps,
+        "results": episodes,
+        "ep_lengths": [[10, 20]] * 3,
+        "policy_results": [[e - 1.0 for e in pair] for pair in episodes],
+    }
+    diag = None
+    if diagnostics is not None:
+        diag = [{"timesteps": t, **{k: v[i] for k, v in diagnostics.items()}} for i, t in enumerate(steps)]
+    _finished_run(out, spec, rows, diagnostics=diag, evaluations=evaluations)
+    return spec
+
+
+def test_diagnostics_of_one_evaluation_and_their_table_over_seeds(tmp_path):
+    # The share is that evaluation's: the plans and overrides between the two readings, not the run's totals.
+    before = {"deterministic_plans": 10.0, "mean_overridden": 4.0, "critic_loss": 0.5, "calls": 50.0}
+    after = {"deterministic_plans": 30.0, "mean_overridden": 9.0, "critic_loss": 0.5, "calls": 70.0, "model_val_mse": 0.25}
+    row = learn._diagnostics_row(80, before, after)
+    assert set(row) == set(learn.DIAGNOSTIC_FIELDS) and row["timesteps"] == 80
+    assert row["override_share"] == pytest.approx(5 / 20) and row["eval_plans"] == 20.0 and row["calls"] == 70.0
+    assert row["model_val_mse"] == 0.25 and row["imagined_critic_loss"] is None  # absent: an empty cell
+    assert learn._diagnostics_row(0, {}, {})["override_share"] is None  # an evaluation without a plan has no share
+
+    out = tmp_path / "sweep"
+    specs = [
+        _smoke_run(out, "sac", 0, [1.0, 2.0, 3.0]),
+        _smoke_run(
+            out,
+            "value_sum-ensemble",
+            0,
+            [1.0, 5.0, 9.0],
+            {"model_val_mse": [None, 0.2, 0.1], "override_share": [None, 0.5, 0.25], "critic_loss": [None, 2.0, 1.0]},
+        ),
+        _smoke_run(
+            out,
+            "value_sum-ensemble",
+            1,
+            [1.0, 7.0, 9.0],
+            {"model_val_mse": [None, 0.4, None], "override_share": [None, 0.1, 0.75], "critic_loss": [None, 4.0, 3.0]},
+        ),
+    ]
+    assert _rows(out / specs[1].relpath / "diagnostics.csv")[0]["model_val_mse"] == ""
+    assert not (out / specs[0].relpath / "diagnostics.csv").exists()
+    report.aggregate(out, specs)
+    table = (out / "diagnostics.md").read_text()
+    assert f"## {SMOKE.envs[0].env_id}, value_sum-ensemble (seeds: 2)" in table and ", sac (" not in table
+    # Mean over the seeds that have a number; "-" where none has (no fit yet, no plan, no imagined update logged).
+    assert "| 0 | - | - | - | - | +1.0 |" in table
+    assert "| 80 | 0.3 | 30.0% | 3 | - | +1.0 |" in table
+    assert "| 160 | 0.1 | 50.0% | 2 | - | +1.0 |" in table
+
+
+def test_optional_files_that_do_not_match_are_left_out_and_the_run_still_counts(tmp_path):
+    out = tmp_path / "sweep"
+    spec = _smoke_run(out, "value_sum-ensemble", 0, [1.0, 2.0, 3.0], {"critic_loss": [1.0, 2.0, 3.0]})
+    other = _smoke_run(out, "value_sum-ensemble", 1, [1.0, 2.0, 3.0], {"critic_loss": [1.0, 2.0, 3.0]})
+    # Another run's diagnostics (other steps) and an evaluations.npz cut short.
+    path = out / spec.relpath / "diagnostics.csv"
+    path.write_text(path.read_text().replace("\n160,", "\n240,"))
+    npz = out / other.relpath / "evaluations.npz"
+    npz.write_bytes(npz.read_bytes()[:100])
+    assert learn.is_done(out / spec.relpath, spec) and learn.is_done(out / other.relpath, other)  # not validated
+    with pytest.warns(UserWarning) as caught:
+        report.aggregate(out, [spec, other])
+    messages = " ".join(str(w.message) for w in caught)
+    assert "diagnostics.csv: its steps are not those of eval.csv" in messages and "evaluations.npz: cannot be read" in messages
+    assert [r["n_seeds"] for r in _rows(out / "summary.csv")] == ["2"]
+    assert "(seeds: 1)" in (out / "diagnostics.md").read_text()
+    zoo = [p.relative_to(out) for p in (out / report.ZOO_DIR).rglob("evaluations.npz")]
+    assert zoo == [Path(report.ZOO_DIR, "value_sum-ensemble", f"{spec.env_id}_0", "evaluations.npz")]
+    # The tree is made anew: once no run has the file, none of it is left.
+    (out / spec.relpath / "evaluations.npz").unlink()
+    with pytest.warns(UserWarning) as caught:
+        report.aggregate(out, [spec, other])
+    assert "evaluations.npz: cannot be read" in " ".join(str(w.message) for w in caught)
+    assert not (out / report.ZOO_DIR).exists()
+
+
+def test_rl_zoo_plot_script_reads_the_sweep(tmp_path):
+    for module in ("rl_zoo3", "seaborn", "scipy", "pytablewriter"):  # what rl_zoo3.plots.all_plots imports
+        pytest.importorskip(module)
+    out = tmp_path / "sweep"
+    # Seed s's episodes average returns[t] = 10 t / 80 + s + 1 (its two episodes 1 below and above).
+    specs = [_smoke_run(out, m, s, [s + 1.0, s + 11.0, s + 21.0]) for m in ("sac", "value_sum-ensemble+D1") for s in (0, 1)]
+    report.write_zoo_tree(out, [report.read_curve(out / s.relpath, s) for s in specs])
+    command = [
+        sys.executable,
+        "-m",
+        "rl_zoo3.cli",
+        "all_plots",
+        "-a",
+        "sac",
+        "value_sum-ensemble+D1",
+        "-e",
+        SMOKE.envs[0].env_id,
+    ]
+    command += ["-f", str(out / report.ZOO_DIR), "-l", "ours", "--no-display", "--no-million", "-o", str(tmp_path / "zoo")]
+    done = subprocess.run(command, env={**os.environ, "MPLBACKEND": "Agg"}, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    import pickle
+
+    results = pickle.loads((tmp_path / "zoo.pkl").read_bytes())[SMOKE.envs[0].env_id]
+    assert set(results) == {"SAC-ours", "VALUE_SUM-ENSEMBLE+D1-ours"}  # the zoo upper-cases the algo; folders are lower
+    for curve in results.values():
+        np.testing.assert_array_equal(curve["timesteps"], [0, 80, 160])
+        np.testing.assert_allclose(curve["mean"], [1.5, 11.5, 21.5])  # over seeds and episodes
+        np.testing.assert_allclose(sorted(curve["last_evals"]), [21.0, 22.0])  # each seed's last evaluation
+
+
+def test_without_rliable_the_table_says_why_there_is_no_iqm(tmp_path, monkeypatch):
+    out = tmp_path / "sweep"
+    specs = [_smoke_run(out, "sac", s, [0.0, 1.0, 2.0]) for s in (0, 1)]
+    monkeypatch.setattr(report, "_rliable", lambda: "ModuleNotFoundError: No module named 'rliable'")
+    written = report.aggregate(out, specs)
+    assert "rliable does not import (ModuleNotFoundError" in (out / "table.md").read_text()
+    assert not (out / "iqm.md").exists() and out / "iqm.md" not in written
+
+
+def test_iqm_and_stratified_bootstrap_intervals_with_rliable(tmp_path):
+    if isinstance(report._rliable(), str):
+        pytest.skip(f"rliable does not import: {report._rliable()}")
+    # Five seeds: the IQM drops the lowest and the highest and averages the other three.
+    finals = [10.0, 20.0, 30.0, 40.0, 1000.0]
+    curves = [_curve("sac", seed, [0, 10, r]) for seed, r in enumerate(finals)]
+    (row,) = report.interval_estimates(curves, reps=500)
+    aucs = [5 + 0.25 * r for r in finals]  # (0.5 * 10 * 50 + 0.5 * (10 + r) * 50) / 100
+    assert row["n_seeds"] == 5 and row["final_iqm"] == pytest.approx(30.0) and row["auc_iqm"] == pytest.approx(12.5)
+    for name, values in (("final", finals), ("auc", aucs)):
+        assert min(values) <= row[f"{name}_ci_low"] <= row[f"{name}_iqm"] <= row[f"{name}_ci_high"] <= max(values)
+    assert report.interval_estimates(curves, reps=500) == [row]  # a fixed bootstrap seed: the same interval again
+    out = tmp_path / "sweep"
+    specs = [_smoke_run(out, "sac", s, [0.0, 1.0, 2.0 + s]) for s in (0, 1)]
+    report.aggregate(out, specs, iqm_reps=200)
+    assert "| SparseInvertedDoublePendulum-v5 | sac | 2 | 2.5 ± 0.7 | 2.5 [2.0, 3.0] |" in (out / "iqm.md").read_text()
+    assert [r["final_iqm"] for r in _rows(out / "iqm.csv")] == ["2.5"]

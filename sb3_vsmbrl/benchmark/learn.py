@@ -8,13 +8,16 @@ override the budget and, for ``smoke`` only, shrink the networks), evaluates the
 
     OUT/runs/ENV/METHOD/seedS/eval.csv     one row per evaluation, written as the run goes
     OUT/runs/ENV/METHOD/seedS/done.json    the run's settings, fingerprint, wall time; its presence marks it finished
+    OUT/runs/ENV/METHOD/seedS/diagnostics.csv, evaluations.npz    VSMBRL's training diagnostics at each evaluation;
+                                           every episode, as SB3's EvalCallback stores them (optional, not validated)
 
 A finished run whose files validate (:func:`load_run`: the fingerprint of its settings, every column, finite numbers,
 the whole budget) is skipped, so an interrupted sweep resumes where it stopped; SIGTERM and SIGINT end the workers and
 leave every run finished or redoable. ``--variant NAME=JSON`` adds ``METHOD+NAME`` beside every VSMBRL method, its
 constructor arguments updated, for ablations. Jobs run in a local process pool (``--workers``) or on a Ray cluster
 (``--ray-address``). When every job is through, :mod:`sb3_vsmbrl.benchmark.report` aggregates the finished runs into
-``summary.csv``, ``table.md`` (the paper's Table I beside ours) and one learning-curve PNG per env.
+``summary.csv``, ``table.md`` (the paper's Table I beside ours) and one learning-curve PNG per env, with
+``diagnostics.md``, ``iqm.md`` and the RL Zoo's layout ``rl_zoo/`` from the optional files.
 """
 
 from __future__ import annotations
@@ -63,6 +66,26 @@ EVAL_FIELDS = (
     "policy_return_mean",
     "train_time_s",
     "eval_time_s",
+)
+#: Columns of ``diagnostics.csv``, one row per evaluation of a VSMBRL run (:meth:`VSMBRL.training_diagnostics` at
+#: that point; an empty cell for a figure not there yet, such as the model's before its first fit). ``eval_plans`` is
+#: the deterministic plans of that evaluation's planner episodes, ``override_share`` the share of them that did not
+#: take the policy's mean action; the other counters are the run's totals so far. Not part of a run's validation.
+DIAGNOSTIC_FIELDS = (
+    "timesteps",
+    "override_share",
+    "eval_plans",
+    "critic_loss",
+    "imagined_critic_loss",
+    "model_val_mse",
+    "model_val_loss",
+    "model_train_loss",
+    "imagined_updates_per_step",
+    "calls",
+    "fallbacks",
+    "invalid_candidates",
+    "deterministic_plans",
+    "mean_overridden",
 )
 #: Between a method and its variant's name: ``value_sum-ensemble+d1off`` (``--variant``).
 VARIANT_SEP = "+"
@@ -437,19 +460,42 @@ def recorded_specs(out_dir: str | Path, env_order: Sequence[str] = ()) -> list[R
 
 
 # ---------------------------------------------------------------------------------------------------- one run
-def _write_csv(path: Path, rows: Iterable[dict[str, float]]) -> None:
+def _write_csv(path: Path, rows: Iterable[Mapping[str, float | None]], fields: Sequence[str] = EVAL_FIELDS) -> None:
     tmp = path.with_suffix(".csv.tmp")
     with open(tmp, "w", newline="") as file:
-        writer = csv.DictWriter(file, fieldnames=EVAL_FIELDS)
+        writer = csv.DictWriter(file, fieldnames=fields)  # None (a figure not there) is written as an empty cell
         writer.writeheader()
         writer.writerows(rows)
     os.replace(tmp, path)  # a reader never sees half a file
 
 
-def write_run(run_dir: Path, rows: list[dict[str, float]], done: dict[str, Any] | None = None) -> None:
-    """Write ``eval.csv`` (and, for a finished run, ``done.json``) under ``run_dir``."""
+def _write_evaluations(path: Path, evaluations: Mapping[str, Sequence[Any]]) -> None:
+    """``evaluations.npz`` as SB3's EvalCallback writes it (``timesteps``, ``results`` and ``ep_lengths``, one row
+    of episodes per evaluation), which RL Zoo's plot scripts read; ``policy_results`` holds the actor alone."""
+    import numpy as np
+
+    tmp = path.with_suffix(".npz.tmp")
+    with open(tmp, "wb") as file:  # a file object: np.savez would add ".npz" to a name
+        arrays: dict[str, Any] = {key: np.asarray(value) for key, value in evaluations.items()}
+        np.savez(file, **arrays)
+    os.replace(tmp, path)
+
+
+def write_run(
+    run_dir: Path,
+    rows: list[dict[str, float]],
+    done: dict[str, Any] | None = None,
+    diagnostics: Sequence[Mapping[str, float | None]] | None = None,
+    evaluations: Mapping[str, Sequence[Any]] | None = None,
+) -> None:
+    """Write ``eval.csv`` (and, for a finished run, ``done.json``, last) under ``run_dir``; ``diagnostics.csv`` and
+    ``evaluations.npz`` too when given (:func:`run_job`'s ``diagnostics`` and ``evaluations``)."""
     run_dir.mkdir(parents=True, exist_ok=True)
     _write_csv(run_dir / "eval.csv", rows)
+    if diagnostics:
+        _write_csv(run_dir / "diagnostics.csv", diagnostics, DIAGNOSTIC_FIELDS)
+    if evaluations:
+        _write_evaluations(run_dir / "evaluations.npz", evaluations)
     if done is not None:
         tmp = run_dir / "done.json.tmp"
         tmp.write_text(json.dumps(done, indent=2, sort_keys=True, default=str))
@@ -555,7 +601,9 @@ def run_job(spec: RunSpec, run_dir: str | None = None, threads: int = 1) -> dict
     :param spec: the run
     :param run_dir: where to write progress; None writes nothing
     :param threads: torch intra-op threads (1 per job: jobs, not threads, fill the cores)
-    :return: ``{"rows": [...], "done": {...}}``
+    :return: ``{"rows": [...], "done": {...}, "diagnostics": [...], "evaluations": {...}}``: the ``eval.csv`` rows,
+        the ``diagnostics.csv`` rows (:data:`DIAGNOSTIC_FIELDS`; empty for SAC), and every episode's return and
+        length (``evaluations.npz``: ``timesteps`` (T,), ``results``, ``ep_lengths`` and ``policy_results`` (T, episodes))
     """
     import gymnasium as gym
     import torch as th
@@ -572,6 +620,8 @@ def run_job(spec: RunSpec, run_dir: str | None = None, threads: int = 1) -> dict
     th.set_num_threads(threads)
     out = Path(run_dir) if run_dir is not None else None
     rows: list[dict[str, float]] = []
+    diagnostics: list[dict[str, float | None]] = []
+    evaluations: dict[str, list[Any]] = {"timesteps": [], "results": [], "ep_lengths": [], "policy_results": []}
 
     def make_eval_env(seed: int) -> DummyVecEnv:
         env = DummyVecEnv([lambda: Monitor(gym.make(spec.env_id, **dense_eval_kwargs(spec.env_id)))])
@@ -591,7 +641,9 @@ def run_job(spec: RunSpec, run_dir: str | None = None, threads: int = 1) -> dict
 
     def evaluate(model: Any) -> None:
         start = time.perf_counter()
+        before = model.training_diagnostics() if spec.algo == "vsmbrl" else {}
         returns, lengths = episodes(model, eval_env)
+        after = model.training_diagnostics() if spec.algo == "vsmbrl" else {}
         policy_returns = episodes(model.policy, policy_env)[0] if spec.algo == "vsmbrl" else returns
         clock["eval"] += time.perf_counter() - start
         row = {
@@ -604,9 +656,14 @@ def run_job(spec: RunSpec, run_dir: str | None = None, threads: int = 1) -> dict
             "eval_time_s": round(clock["eval"], 3),
         }
         rows.append(row)
+        for key, value in (("timesteps", row["timesteps"]), ("results", returns), ("ep_lengths", lengths)):
+            evaluations[key].append(value)
+        evaluations["policy_results"].append(policy_returns)
+        if spec.algo == "vsmbrl":
+            diagnostics.append(_diagnostics_row(row["timesteps"], before, after))
         if out is not None:
             try:
-                write_run(out, rows)
+                write_run(out, rows, diagnostics=diagnostics, evaluations=evaluations)
             except OSError:  # a Ray worker that cannot reach the driver's disk: the rows still come back
                 pass
 
@@ -643,7 +700,18 @@ def run_job(spec: RunSpec, run_dir: str | None = None, threads: int = 1) -> dict
         done["plan_stats"] = dict(model.plan_stats)
     for env in (eval_env, policy_env, model.env):
         env.close()
-    return {"rows": rows, "done": done}
+    return {"rows": rows, "done": done, "diagnostics": diagnostics, "evaluations": evaluations}
+
+
+def _diagnostics_row(timesteps: float, before: Mapping[str, float], after: Mapping[str, float]) -> dict[str, float | None]:
+    """One ``diagnostics.csv`` row from :meth:`VSMBRL.training_diagnostics` before and after the planner's evaluation
+    episodes: the figures as they stand after it, and that evaluation's own share of plans that overrode the mean."""
+    plans = after.get("deterministic_plans", 0.0) - before.get("deterministic_plans", 0.0)
+    overridden = after.get("mean_overridden", 0.0) - before.get("mean_overridden", 0.0)
+    row: dict[str, float | None] = {name: after.get(name) for name in DIAGNOSTIC_FIELDS}
+    # No plan in this evaluation (the model not ready yet: the policy acted alone) leaves the share empty, not 0.
+    row.update(timesteps=timesteps, eval_plans=plans, override_share=overridden / plans if plans > 0 else None)
+    return row
 
 
 # ---------------------------------------------------------------------------------------------------- sweeps
@@ -706,7 +774,7 @@ def _stop_pool(pool: ProcessPoolExecutor, grace_s: float = 5.0) -> None:
 
 
 def _finish(out_dir: Path, spec: RunSpec, result: dict[str, Any], report: Report, index: str) -> None:
-    write_run(out_dir / spec.relpath, result["rows"], result["done"])
+    write_run(out_dir / spec.relpath, result["rows"], result["done"], result.get("diagnostics"), result.get("evaluations"))
     last = result["rows"][-1]
     report(
         f"{index} done {spec.env_id} {spec.method} seed {spec.seed}: return {last['return_mean']:.1f} "

@@ -1,4 +1,7 @@
-"""Aggregation of a learning sweep: ``summary.csv``, ``table.md`` and ``curves_ENV.png`` under the sweep's folder.
+"""Aggregation of a learning sweep: ``summary.csv``, ``table.md`` and ``curves_ENV.png`` under the sweep's folder, and,
+from the files newer runs write beside ``eval.csv``, ``diagnostics.md`` (the VSMBRL runs' training diagnostics),
+``iqm.csv``/``iqm.md`` (interquartile means with stratified bootstrap intervals, when rliable imports) and ``rl_zoo/``
+(every run's ``evaluations.npz`` in the RL Zoo's layout, for ``rl_zoo3.plots``).
 
 Per (env, method), over seeds:
 
@@ -29,7 +32,9 @@ import csv
 import importlib.util
 import itertools
 import math
+import shutil
 import warnings
+import zipfile
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,6 +44,7 @@ import numpy as np
 import yaml
 
 from sb3_vsmbrl.benchmark.learn import (
+    DIAGNOSTIC_FIELDS,
     DYNAMICS,
     SCORINGS,
     VARIANT_SEP,
@@ -81,6 +87,8 @@ class Curve:
     wall_time_s: float
     policy_returns: np.ndarray | None = None  # (T,), the actor alone; None for runs logged without it
     code: str = "unknown"  # learn.code_fingerprint() of the code that made the run
+    diagnostics: dict[str, np.ndarray] | None = None  # diagnostics.csv by column, (T,) each, NaN for an empty cell
+    evaluations: Path | None = None  # the run's evaluations.npz, when it has one that matches eval.csv
 
 
 @dataclass
@@ -106,14 +114,60 @@ def read_curve(run_dir: Path, spec: RunSpec) -> Curve:
     :raises BadRun: when its files do not validate (:func:`sb3_vsmbrl.benchmark.learn.load_run`)
     """
     rows, done = load_run(run_dir, spec)
+    timesteps = np.array([r["timesteps"] for r in rows])
     return Curve(
         spec=spec,
-        timesteps=np.array([r["timesteps"] for r in rows]),
+        timesteps=timesteps,
         returns=np.array([r["return_mean"] for r in rows]),
         wall_time_s=float(done.get("wall_time_s", math.nan)),
         policy_returns=np.array([r["policy_return_mean"] for r in rows]),
         code=str(done.get("code", "unknown")),
+        diagnostics=read_diagnostics(run_dir, timesteps),
+        evaluations=check_evaluations(run_dir, timesteps),
     )
+
+
+def read_diagnostics(run_dir: Path, timesteps: np.ndarray) -> dict[str, np.ndarray] | None:
+    """``diagnostics.csv`` of a run (:data:`sb3_vsmbrl.benchmark.learn.DIAGNOSTIC_FIELDS`) by column, NaN for an
+    empty cell or a column the file lacks; None when the run has none (SAC, runs of older code). The file is optional:
+    one that cannot be read, or whose steps are not those of ``eval.csv``, is left out with a warning."""
+    path = run_dir / "diagnostics.csv"
+    if not path.is_file():
+        return None
+    try:
+        with open(path, newline="") as file:
+            rows = list(csv.DictReader(file))
+        columns = {
+            name: np.array([math.nan if row.get(name) in (None, "") else float(row[name]) for row in rows])
+            for name in DIAGNOSTIC_FIELDS
+        }
+    except (OSError, UnicodeDecodeError, csv.Error, ValueError) as error:
+        warnings.warn(f"{path}: cannot be read ({error}); its diagnostics are left out", stacklevel=2)
+        return None
+    if not np.array_equal(columns["timesteps"], timesteps):
+        warnings.warn(f"{path}: its steps are not those of eval.csv; its diagnostics are left out", stacklevel=2)
+        return None
+    return columns
+
+
+def check_evaluations(run_dir: Path, timesteps: np.ndarray) -> Path | None:
+    """The run's ``evaluations.npz`` when it holds ``timesteps`` equal to ``eval.csv``'s and ``results`` and
+    ``ep_lengths`` of one row per evaluation; None without one, and with a warning for one that does not."""
+    path = run_dir / "evaluations.npz"
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path) as data:
+            steps, results, lengths = data["timesteps"], data["results"], data["ep_lengths"]
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as error:
+        warnings.warn(f"{path}: cannot be read ({error!r}); left out of rl_zoo/", stacklevel=2)
+        return None
+    if not (np.array_equal(steps, timesteps) and results.ndim == 2 and len(results) == len(steps)) or (
+        lengths.shape != results.shape
+    ):
+        warnings.warn(f"{path}: does not match eval.csv (steps or shapes); left out of rl_zoo/", stacklevel=2)
+        return None
+    return path
 
 
 def normalized_auc(timesteps: np.ndarray, returns: np.ndarray) -> float:
@@ -391,14 +445,205 @@ def _paper_lines(summaries: Sequence[Summary], paper: PaperResults | None) -> li
     return lines
 
 
-def aggregate(out_dir: str | Path, specs: Sequence[RunSpec], paper_results: str | Path | None = PAPER_TABLE) -> list[Path]:
+#: The columns of ``diagnostics.md``: a ``diagnostics.csv`` column (or, for ``gap``, eval.csv's planner return less
+#: the actor's), its heading, and its format.
+DIAGNOSTICS_TABLE = (
+    ("model_val_mse", "Model held-out MSE", "{:.4g}"),
+    ("override_share", "Plans off the mean action", "{:.1%}"),
+    ("critic_loss", "Critic loss, real", "{:.4g}"),
+    ("imagined_critic_loss", "Critic loss, imagined", "{:.4g}"),
+    ("gap", "Planner - actor return", "{:+.1f}"),
+)
+
+
+def diagnostics_lines(curves: Sequence[Curve]) -> list[str]:
+    """``diagnostics.md``: per (env, method) with ``diagnostics.csv`` files, one row per evaluation step, each column
+    the mean over the seeds that have a number there ("-" where none has: the model before its first fit, an
+    evaluation without a plan); an empty list when no run has diagnostics."""
+    groups: dict[tuple[str, str], list[Curve]] = {}
+    for curve in curves:
+        if curve.diagnostics is not None:
+            groups.setdefault((curve.spec.env_id, curve.spec.method), []).append(curve)
+    if not groups:
+        return []
+    lines = [
+        "# Training diagnostics of the VSMBRL runs (mean over seeds at each evaluation)",
+        "",
+        "From each run's `diagnostics.csv` (`VSMBRL.training_diagnostics()` at each evaluation) and `eval.csv`. "
+        "*Model held-out MSE*: the ensemble's latest fit, elites, normalised units (none for the simulator). "
+        "*Plans off the mean action*: the share of that evaluation's deterministic plans whose chosen candidate was "
+        "not the policy's mean action. *Critic loss*: the latest SAC update's, on a real (D2) and an imagined (D1) "
+        "minibatch. *Planner - actor return*: the evaluation return with the planner less that of the SAC actor alone "
+        "(the two evaluations draw start states of their own, so it is not 0 even where the planner does not act).",
+        "",
+    ]
+    for (env_id, method), group in groups.items():
+        steps = sorted({float(t) for c in group for t in c.timesteps})
+        header = ["Steps", *(title for _, title, _ in DIAGNOSTICS_TABLE)]
+        lines += [f"## {env_id}, {method} (seeds: {len(group)})", "", "| " + " | ".join(header) + " |"]
+        lines.append("|" + "|".join(["---"] * len(header)) + "|")
+        for step in steps:
+            cells = [_steps(step)]
+            for key, _, fmt in DIAGNOSTICS_TABLE:
+                values = []
+                for curve in group:
+                    at = np.flatnonzero(curve.timesteps == step)
+                    if at.size == 0 or curve.diagnostics is None:
+                        continue
+                    if key == "gap":
+                        value = (
+                            math.nan if curve.policy_returns is None else curve.returns[at[0]] - curve.policy_returns[at[0]]
+                        )
+                    else:
+                        value = curve.diagnostics[key][at[0]]
+                    if math.isfinite(value):
+                        values.append(float(value))
+                cells.append(fmt.format(float(np.mean(values))) if values else "-")
+            lines.append("| " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
+
+
+def _rliable() -> tuple[Any, Any] | str:
+    """rliable's ``library`` and ``metrics``, or why they do not import (not installed; rliable 1.2 also needs
+    ``arch < 8``, which does not import with pandas 3)."""
+    try:
+        from rliable import library, metrics
+    except Exception as error:  # an ImportError, or a TypeError from a dependency's version
+        return f"{type(error).__name__}: {error}"
+    return library, metrics
+
+
+#: Columns of ``iqm.csv``.
+IQM_FIELDS = (
+    "env_id",
+    "method",
+    "n_seeds",
+    "final_iqm",
+    "final_ci_low",
+    "final_ci_high",
+    "auc_iqm",
+    "auc_ci_low",
+    "auc_ci_high",
+)
+
+
+def interval_estimates(curves: Sequence[Curve], reps: int = 2000, seed: int = 0) -> list[dict[str, Any]] | str:
+    """Per (env, method), the interquartile mean over seeds of the final return and of the AUC, each with a 95%
+    stratified bootstrap confidence interval (rliable, Agarwal et al. 2021; percentile method, ``reps`` resamples,
+    the seeds of each column resampled on their own); rows of :data:`IQM_FIELDS`, in first-seen order. With fewer
+    than four seeds the IQM trims nothing and equals the mean.
+
+    :return: the rows, or why rliable is not available
+    """
+    modules = _rliable()
+    if isinstance(modules, str):
+        return modules
+    library, metrics = modules
+    groups: dict[tuple[str, str], list[Curve]] = {}
+    for curve in curves:
+        groups.setdefault((curve.spec.env_id, curve.spec.method), []).append(curve)
+    scores = {
+        key: np.array([[float(c.returns[-1]), normalized_auc(c.timesteps, c.returns)] for c in group])  # (seeds, 2)
+        for key, group in groups.items()
+    }
+
+    def iqm(x: np.ndarray) -> np.ndarray:  # (seeds, 2) -> (2,)
+        return np.array([metrics.aggregate_iqm(x[:, 0]), metrics.aggregate_iqm(x[:, 1])])
+
+    rows = []
+    # rliable 1.2 draws its resamples from NumPy's global generator whatever random_state says: seed that one for
+    # intervals that a rebuild reproduces, and give it back as it was.
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)  # arch's note on random_state, which rliable passes on
+            for (env_id, method), matrix in scores.items():
+                point, interval = library.get_interval_estimates(
+                    {"run": matrix}, iqm, reps=reps, random_state=np.random.RandomState(seed)
+                )
+                (final, auc), ((final_low, auc_low), (final_high, auc_high)) = point["run"], interval["run"]
+                numbers = [float(x) for x in (final, final_low, final_high, auc, auc_low, auc_high)]
+                rows.append(dict(zip(IQM_FIELDS, (env_id, method, len(matrix), *numbers), strict=True)))
+    finally:
+        np.random.set_state(state)
+    return rows
+
+
+def iqm_lines(rows: Sequence[dict[str, Any]], summaries: Sequence[Summary]) -> list[str]:
+    """``iqm.md``: the IQM and its interval beside the mean ± std of ``table.md``, one row per (env, method)."""
+    by_key = {(s.env_id, s.method): s for s in summaries}
+    header = ["Env", "Method", "Seeds", "Final, mean ± std", "Final, IQM [95% CI]", "AUC, mean ± std", "AUC, IQM [95% CI]"]
+    lines = [
+        "# Interquartile mean over seeds, 95% stratified bootstrap confidence interval (rliable)",
+        "",
+        "Beside the mean ± std (ddof = 1) of `table.md`. With fewer than four seeds the IQM trims nothing and equals "
+        "the mean, and an interval from so few seeds is rough.",
+        "",
+        "| " + " | ".join(header) + " |",
+        "|" + "|".join(["---"] * len(header)) + "|",
+    ]
+    for row in rows:
+        s = by_key[(row["env_id"], row["method"])]
+        lines.append(
+            f"| {row['env_id']} | {row['method']} | {row['n_seeds']} | {_fmt(s.final_mean, s.final_std)} | "
+            f"{row['final_iqm']:.1f} [{row['final_ci_low']:.1f}, {row['final_ci_high']:.1f}] | "
+            f"{_fmt(s.auc_mean, s.auc_std)} | {row['auc_iqm']:.1f} [{row['auc_ci_low']:.1f}, {row['auc_ci_high']:.1f}] |"
+        )
+    lines.append("")
+    return lines
+
+
+#: The folder of the RL Zoo's layout under a sweep's folder: ``rl_zoo/METHOD/ENV_SEED/evaluations.npz``.
+ZOO_DIR = "rl_zoo"
+
+
+def write_zoo_tree(out: Path, curves: Sequence[Curve]) -> Path | None:
+    """Copy every run's ``evaluations.npz`` into the RL Zoo's layout, ``out/rl_zoo/ALGO/ENV_N/evaluations.npz``, the
+    method as ALGO (in lower case, as ``rl_zoo3.plots.all_plots`` looks it up) and the seed as N. The tree is made
+    anew from ``curves`` at every aggregate, like ``summary.csv``; only its own files are removed.
+
+    :return: the tree's folder, or None when no run has the file
+    """
+    root = out / ZOO_DIR
+    for old in root.glob("*/*/evaluations.npz"):
+        old.unlink()
+    for folder in [*root.glob("*/*"), *root.glob("*"), root]:
+        try:
+            folder.rmdir()  # the empty ones only
+        except OSError:
+            pass
+    owners: dict[Path, str] = {}
+    for curve in curves:
+        if curve.evaluations is None:
+            continue
+        spec = curve.spec
+        target = root / spec.method.lower() / f"{spec.env_id}_{spec.seed}" / "evaluations.npz"
+        if owners.setdefault(target, spec.method) != spec.method:
+            warnings.warn(
+                f"{spec.method} and {owners[target]} share {target.parent} in {ZOO_DIR}/ (case); left out", stacklevel=2
+            )
+            continue
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(curve.evaluations, target)
+    return root if owners else None
+
+
+def aggregate(
+    out_dir: str | Path,
+    specs: Sequence[RunSpec],
+    paper_results: str | Path | None = PAPER_TABLE,
+    iqm_reps: int = 2000,
+) -> list[Path]:
     """Aggregate the finished runs among ``specs`` under ``out_dir``; runs not finished yet are listed as missing.
 
     :param out_dir: the sweep's folder
     :param specs: the sweep's runs
     :param paper_results: YAML of the paper's numbers (module docstring), by default the paper's Table I; None for
         a table without paper columns
-    :return: the files written
+    :param iqm_reps: bootstrap resamples of ``iqm.md`` (about 0.3 s per 1000 and (env, method) on one core)
+    :return: the files written (``rl_zoo/`` as one folder)
     """
     out = Path(out_dir)
     curves: list[Curve] = []
@@ -450,6 +695,17 @@ def aggregate(out_dir: str | Path, specs: Sequence[RunSpec], paper_results: str 
     if len(codes) > 1:
         lines.append("**The runs above come from different code; compare them with care.**")
     lines.append("")
+    estimates = interval_estimates(curves, iqm_reps) if curves else []
+    if isinstance(estimates, str):
+        lines += [f"No IQM with bootstrap intervals (iqm.md): rliable does not import ({estimates}).", ""]
+    elif estimates:
+        with open(out / "iqm.csv", "w", newline="") as file:
+            iqm_writer = csv.DictWriter(file, fieldnames=IQM_FIELDS)
+            iqm_writer.writeheader()
+            iqm_writer.writerows(estimates)
+        (out / "iqm.md").write_text("\n".join(iqm_lines(estimates, summaries)))
+        written += [out / "iqm.csv", out / "iqm.md"]
+        lines += ["Interquartile means with 95% stratified bootstrap intervals (rliable): iqm.md.", ""]
     if missing:
         lines += ["Runs not finished (left out above):", ""]
         lines += [f"- {s.env_id} {s.method} seed {s.seed}{why}" for s, why in missing]
@@ -457,6 +713,14 @@ def aggregate(out_dir: str | Path, specs: Sequence[RunSpec], paper_results: str 
     table_path = out / "table.md"
     table_path.write_text("\n".join(lines))
     written.append(table_path)
+
+    diagnostics = diagnostics_lines(curves)
+    if diagnostics:
+        (out / "diagnostics.md").write_text("\n".join(diagnostics))
+        written.append(out / "diagnostics.md")
+    zoo = write_zoo_tree(out, curves)
+    if zoo is not None:
+        written.append(zoo)
 
     if curves and importlib.util.find_spec("matplotlib") is None:
         warnings.warn("matplotlib is not installed: no curves (pip install 'sb3-vsmbrl[plots]')", stacklevel=2)
