@@ -29,6 +29,7 @@ FLOORS = {
     "vsmbrl": 3,
     # what uses it
     "experts": 4,
+    "evaluation": 4,
     "zoo": 4,
     "train": 4,
     "demo": 4,

@@ -608,7 +608,6 @@ def run_job(spec: RunSpec, run_dir: str | None = None, threads: int = 1) -> dict
     import gymnasium as gym
     import torch as th
     from stable_baselines3 import SAC
-    from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.evaluation import evaluate_policy
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv
@@ -616,6 +615,7 @@ def run_job(spec: RunSpec, run_dir: str | None = None, threads: int = 1) -> dict
     import sb3_vsmbrl
     from sb3_vsmbrl import VSMBRL
     from sb3_vsmbrl.envs import dense_eval_kwargs
+    from sb3_vsmbrl.evaluation import PeriodicEvaluation
 
     th.set_num_threads(threads)
     out = Path(run_dir) if run_dir is not None else None
@@ -667,25 +667,12 @@ def run_job(spec: RunSpec, run_dir: str | None = None, threads: int = 1) -> dict
             except OSError:  # a Ray worker that cannot reach the driver's disk: the rows still come back
                 pass
 
-    class PeriodicEval(BaseCallback):
-        def _on_training_start(self) -> None:
-            evaluate(self.model)
-
-        def _on_step(self) -> bool:
-            if self.num_timesteps % spec.eval_freq == 0:
-                evaluate(self.model)
-            return True
-
-        def _on_training_end(self) -> None:
-            if rows[-1]["timesteps"] != self.num_timesteps:
-                evaluate(self.model)
-
     kwargs = copy.deepcopy(spec.kwargs)
     if spec.algo == "sac":
         model: Any = SAC(spec.policy, spec.env_id, seed=spec.seed, **kwargs)
     else:
         model = VSMBRL(spec.policy, spec.env_id, seed=spec.seed, env_id=spec.env_id, **kwargs)
-    model.learn(spec.n_timesteps, callback=PeriodicEval())
+    model.learn(spec.n_timesteps, callback=PeriodicEvaluation(evaluate, spec.eval_freq))
     done: dict[str, Any] = {
         "fingerprint": spec.fingerprint(),
         "spec": asdict(spec),

@@ -1,0 +1,40 @@
+"""When a learning curve is evaluated: one callback for the benchmark's runs and the demo."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from stable_baselines3.common.callbacks import BaseCallback
+
+
+class PeriodicEvaluation(BaseCallback):
+    """Evaluate the model when training starts, every ``eval_freq`` env steps and when training ends (unless that
+    step was just evaluated): the points of a learning curve, from step 0 to the budget.
+
+    :param evaluate: called with the model at each point; it evaluates and keeps what it wants
+        (``model.num_timesteps`` is the point's step)
+    :param eval_freq: env steps between two points
+    """
+
+    def __init__(self, evaluate: Callable[[Any], None], eval_freq: int) -> None:
+        super().__init__()
+        self.evaluate, self.eval_freq = evaluate, eval_freq
+        #: The step of the latest point (None before the first).
+        self.evaluated_at: int | None = None
+
+    def _evaluate(self) -> None:
+        self.evaluate(self.model)
+        self.evaluated_at = self.model.num_timesteps
+
+    def _on_training_start(self) -> None:
+        self._evaluate()
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps % self.eval_freq == 0:
+            self._evaluate()
+        return True
+
+    def _on_training_end(self) -> None:
+        if self.evaluated_at != self.model.num_timesteps:
+            self._evaluate()
