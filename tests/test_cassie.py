@@ -363,31 +363,18 @@ def test_simulator_model_steps_cassie_like_the_env(env: gym.Env) -> None:
 
 
 # ------------------------------------------------------------------------------------ VSMBRL (N = 3, H = 3)
-def _vsmbrl(dynamics: str, **kwargs: object):
+def _vsmbrl(tiny: dict, dynamics: str, **kwargs: object):
+    """The tests' tiny settings with the paper's Cassie planner (N = 3, H = 3) and earlier starts: a step is slow."""
     from sb3_vsmbrl import VSMBRL
 
-    return VSMBRL(
-        "MlpPolicy",
-        ENV_ID,
-        n_trajectories=3,
-        horizon=3,
-        dynamics=dynamics,
-        learning_starts=32,
-        batch_size=32,
-        model_learning_starts=64,
-        model_train_freq=64,
-        buffer_size=1000,
-        imagined_buffer_size=1000,
-        policy_kwargs=dict(net_arch=[32, 32]),
-        seed=0,
-        device="cpu",
-        **kwargs,
-    )
+    settings = {**tiny, "n_trajectories": 3, "horizon": 3, "learning_starts": 32, "model_learning_starts": 64}
+    settings.update(buffer_size=1000, imagined_buffer_size=1000, seed=0, device="cpu", **kwargs)
+    return VSMBRL("MlpPolicy", ENV_ID, dynamics=dynamics, **settings)
 
 
 @needs_model
-def test_vsmbrl_learns_on_cassie_with_the_ensemble() -> None:
-    model = _vsmbrl("ensemble", dynamics_kwargs=dict(n_members=3, n_elites=2, hidden_size=32, n_layers=2, max_epochs=2))
+def test_vsmbrl_learns_on_cassie_with_the_ensemble(tiny: dict) -> None:
+    model = _vsmbrl(tiny, "ensemble")
     model.learn(100)
     assert model.num_timesteps == 100 and model._n_updates > 0
     assert model.dynamics_model.ready() and int(model.dynamics_model.ensemble.n_fits) >= 1
@@ -396,8 +383,8 @@ def test_vsmbrl_learns_on_cassie_with_the_ensemble() -> None:
 
 
 @needs_model
-def test_vsmbrl_learns_on_cassie_with_the_simulator() -> None:
-    model = _vsmbrl("simulator")
+def test_vsmbrl_learns_on_cassie_with_the_simulator(tiny: dict) -> None:
+    model = _vsmbrl(tiny, "simulator", dynamics_kwargs=None)  # the exact simulator takes none of the ensemble's
     model.learn(48)
     assert model._n_updates > 0 and model.plan_stats["calls"] > 0
     diagnostics = model.dynamics_model.diagnostics()

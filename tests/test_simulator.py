@@ -338,20 +338,12 @@ def test_a_decoder_registered_beside_its_env_is_found(monkeypatch, tmp_path):
         del gym.registry["LazyPendulum-v0"]
 
 
-def test_vsmbrl_learns_and_reloads_with_the_simulator(tmp_path):
+def test_vsmbrl_learns_and_reloads_with_the_simulator(tmp_path, tiny):
     from sb3_vsmbrl import VSMBRL
 
-    model = VSMBRL(
-        "MlpPolicy",
-        "InvertedDoublePendulum-v5",
-        dynamics="simulator",
-        n_trajectories=2,
-        horizon=2,
-        learning_starts=50,
-        batch_size=32,
-        policy_kwargs=dict(net_arch=[32, 32]),
-        seed=0,
-    )
+    # The tiny settings without the ensemble's dynamics_kwargs, planning from step 50 with N = H = 2.
+    settings = {**tiny, "dynamics_kwargs": None, "n_trajectories": 2, "horizon": 2, "learning_starts": 50}
+    model = VSMBRL("MlpPolicy", "InvertedDoublePendulum-v5", dynamics="simulator", seed=0, **settings)
     assert isinstance(model.dynamics_model, SimulatorModel)
     model.learn(150)
     assert model.num_timesteps == 150 and model.imagined_buffer.size() > 0  # the planner ran and fed D1
