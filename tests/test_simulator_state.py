@@ -11,6 +11,8 @@ from sb3_vsmbrl import VSMBRL
 from sb3_vsmbrl.dynamics.simulator import SimulatorModel
 
 TOL = dict(rtol=1e-6, atol=1e-6)  # model outputs and buffer entries are float32
+#: Tiny exact-simulator runs: N = 2 candidates of one step each, an 8-unit network.
+SIMULATOR = dict(dynamics="simulator", n_trajectories=2, horizon=1, policy_kwargs=dict(net_arch=[8]), seed=0)
 
 
 class RecordingVSMBRL(VSMBRL):
@@ -37,17 +39,7 @@ class RecordingVSMBRL(VSMBRL):
 def learn_and_record(env_id, max_episode_steps, steps=240):
     """Two envs (DummyVecEnv, so both auto-reset after terminations and truncations), tiny nets, N=2, H=1."""
     env = make_vec_env(env_id, n_envs=2, seed=0, env_kwargs=dict(max_episode_steps=max_episode_steps))
-    model = RecordingVSMBRL(
-        "MlpPolicy",
-        env,
-        dynamics="simulator",
-        n_trajectories=2,
-        horizon=1,
-        learning_starts=40,
-        batch_size=16,
-        policy_kwargs=dict(net_arch=[8]),
-        seed=0,
-    )
+    model = RecordingVSMBRL("MlpPolicy", env, learning_starts=40, batch_size=16, **SIMULATOR)
     model.first_steps = []
     model.learn(steps)
     positions, obs, imagined, imagined_reward, fallback = zip(*model.first_steps, strict=True)
@@ -146,17 +138,7 @@ def test_subprocess_envs_give_the_same_states_and_learn():
             assert th.equal(sim.env_states(local), sim.env_states(remote))
             local.step(a)
             remote.step(a)
-        model = VSMBRL(
-            "MlpPolicy",
-            remote,
-            dynamics="simulator",
-            n_trajectories=2,
-            horizon=1,
-            learning_starts=10,
-            batch_size=8,
-            policy_kwargs=dict(net_arch=[8]),
-            seed=0,
-        )
+        model = VSMBRL("MlpPolicy", remote, learning_starts=10, batch_size=8, **SIMULATOR)
         model.learn(30)
         diagnostics = model.dynamics_model.diagnostics()
         assert diagnostics["env_states"] == 2 * 20 and diagnostics["decoded_obs"] == diagnostics["unmatched_env_states"] == 0
