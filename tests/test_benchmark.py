@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from sb3_vsmbrl.benchmark import __main__ as bench_main
-from sb3_vsmbrl.benchmark import learn, report
+from sb3_vsmbrl.benchmark import learn, report, specs, storage
 from sb3_vsmbrl.benchmark.learn import METHODS, PRESETS, make_spec, parse_method, plan_runs, run_sweep
 
 SMOKE = PRESETS["smoke"]
@@ -157,8 +157,8 @@ def test_methods_and_specs_follow_the_yaml():
 
 
 def test_yaml_keys_the_harness_cannot_honour_are_refused(monkeypatch):
-    original = learn.load_hyperparams
-    monkeypatch.setattr(learn, "load_hyperparams", lambda algo, env_id: {**original(algo, env_id), "normalize": True})
+    original = specs.load_hyperparams
+    monkeypatch.setattr(specs, "load_hyperparams", lambda algo, env_id: {**original(algo, env_id), "normalize": True})
     with pytest.raises(ValueError, match="normalize"):
         make_spec(SMOKE, SMOKE.envs[0], "sac", 0)
 
@@ -745,3 +745,27 @@ def test_iqm_and_stratified_bootstrap_intervals_with_rliable(tmp_path):
     report.aggregate(out, specs, iqm_reps=200)
     assert "| SparseInvertedDoublePendulum-v5 | sac | 2 | 2.5 ± 0.7 | 2.5 [2.0, 3.0] |" in (out / "iqm.md").read_text()
     assert [r["final_iqm"] for r in _rows(out / "iqm.csv")] == ["2.5"]
+
+
+def test_specs_and_storage_are_split_off_and_learn_still_has_every_name():
+    # What learn held before the split is still there, the very same objects.
+    for module in (specs, storage):
+        for name in module.__all__:
+            assert getattr(learn, name) is getattr(module, name), name
+            assert name in learn.__all__
+    assert learn.make_spec.__module__ == "sb3_vsmbrl.benchmark.specs" and learn.load_run.__module__.endswith(".storage")
+    # Imports run one way: specs <- storage <- report <- learn; nothing below learn imports it (no cycle).
+    import ast
+
+    def imported(module):
+        tree = ast.parse(Path(module.__file__).read_text())
+        return {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+
+    below = {
+        "specs": (specs, ("storage", "report", "learn")),
+        "storage": (storage, ("report", "learn")),
+        "report": (report, ("learn",)),
+    }
+    for name, (module, higher) in below.items():
+        assert not {f"sb3_vsmbrl.benchmark.{h}" for h in higher} & imported(module), name
+    # The fingerprints of runs made before the split still match: test_the_committed_cpu_sweep_rebuilds_its_table.

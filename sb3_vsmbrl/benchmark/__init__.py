@@ -1,4 +1,5 @@
-"""Benchmarks: the paper's learning comparison (:mod:`sb3_vsmbrl.benchmark.learn`, aggregated by
+"""Benchmarks: the paper's learning comparison (:mod:`sb3_vsmbrl.benchmark.learn`; its runs' settings in
+:mod:`~sb3_vsmbrl.benchmark.specs`, their files in :mod:`~sb3_vsmbrl.benchmark.storage`; aggregated by
 :mod:`sb3_vsmbrl.benchmark.report`) and throughput/latency (:mod:`sb3_vsmbrl.benchmark.speed`).
 
 Command line: ``python -m sb3_vsmbrl.benchmark learn --preset cpu`` and ``python -m sb3_vsmbrl.benchmark speed``.

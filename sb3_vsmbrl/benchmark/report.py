@@ -43,17 +43,8 @@ from typing import Any
 import numpy as np
 import yaml
 
-from sb3_vsmbrl.benchmark.learn import (
-    DIAGNOSTIC_FIELDS,
-    DYNAMICS,
-    SCORINGS,
-    VARIANT_SEP,
-    BadRun,
-    RunSpec,
-    load_run,
-    parse_method,
-    split_variant,
-)
+from sb3_vsmbrl.benchmark.specs import DYNAMICS, SCORINGS, VARIANT_SEP, RunSpec, parse_method, split_variant
+from sb3_vsmbrl.benchmark.storage import DIAGNOSTIC_FIELDS, BadRun, load_run
 
 #: The paper's Table I (Sum-Val, Sum-R-Val, Sum-R: value_sum, reward_value, reward_sum; exact simulator), the
 #: default of ``--paper-results``.
@@ -111,7 +102,7 @@ class Summary:
 def read_curve(run_dir: Path, spec: RunSpec) -> Curve:
     """Load ``eval.csv`` and ``done.json`` of a finished run.
 
-    :raises BadRun: when its files do not validate (:func:`sb3_vsmbrl.benchmark.learn.load_run`)
+    :raises BadRun: when its files do not validate (:func:`sb3_vsmbrl.benchmark.storage.load_run`)
     """
     rows, done = load_run(run_dir, spec)
     timesteps = np.array([r["timesteps"] for r in rows])
@@ -128,7 +119,7 @@ def read_curve(run_dir: Path, spec: RunSpec) -> Curve:
 
 
 def read_diagnostics(run_dir: Path, timesteps: np.ndarray) -> dict[str, np.ndarray] | None:
-    """``diagnostics.csv`` of a run (:data:`sb3_vsmbrl.benchmark.learn.DIAGNOSTIC_FIELDS`) by column, NaN for an
+    """``diagnostics.csv`` of a run (:data:`sb3_vsmbrl.benchmark.storage.DIAGNOSTIC_FIELDS`) by column, NaN for an
     empty cell or a column the file lacks; None when the run has none (SAC, runs of older code). The file is optional:
     one that cannot be read, or whose steps are not those of ``eval.csv``, is left out with a warning."""
     path = run_dir / "diagnostics.csv"
