@@ -2,6 +2,7 @@
 against closed-form values. No test here times anything."""
 
 import csv
+import importlib.util
 import json
 import math
 import os
@@ -690,7 +691,9 @@ def test_optional_files_that_do_not_match_are_left_out_and_the_run_still_counts(
 
 def test_rl_zoo_plot_script_reads_the_sweep(tmp_path):
     for module in ("rl_zoo3", "seaborn", "scipy", "pytablewriter"):  # what rl_zoo3.plots.all_plots imports
-        pytest.importorskip(module)
+        # Looked up, not imported: importing rl_zoo3 replaces Gymnasium's TimeLimit for the rest of this process.
+        if importlib.util.find_spec(module) is None:
+            pytest.skip(f"{module} is not installed")
     out = tmp_path / "sweep"
     # Seed s's episodes average returns[t] = 10 t / 80 + s + 1 (its two episodes 1 below and above).
     specs = [_smoke_run(out, m, s, [s + 1.0, s + 11.0, s + 21.0]) for m in ("sac", "value_sum-ensemble+D1") for s in (0, 1)]
