@@ -1,6 +1,6 @@
-"""Imports run one way: envs <- dynamics <- planning <- vsmbrl <- zoo / train / benchmark (docs: STYLE's "The house").
+"""Imports run one way, lower floors never import higher ones: envs <- dynamics <- planning <- vsmbrl <- zoo / benchmark.
 
-Every import statement of the package counts, those inside functions too: a lower floor never imports a higher one.
+Every import statement of the package counts, those inside functions too.
 """
 
 from __future__ import annotations
