@@ -772,3 +772,18 @@ def test_specs_and_storage_are_split_off_and_learn_still_has_every_name():
     for name, (module, higher) in below.items():
         assert not {f"sb3_vsmbrl.benchmark.{h}" for h in higher} & imported(module), name
     # The fingerprints of runs made before the split still match: test_the_committed_cpu_sweep_rebuilds_its_table.
+
+
+def test_the_table1_preset_runs_every_env_of_the_papers_table():
+    import yaml
+
+    entries = yaml.safe_load(report.PAPER_TABLE.read_text())["entries"]
+    preset = PRESETS["table1"]
+    runs = plan_runs(preset)
+    assert {r.env_id for r in runs} == set(entries)
+    assert {r.method for r in runs} == {"sac", "value_sum-ensemble"} | {f"{s}-simulator" for s in specs.SCORINGS}
+    assert len(runs) == len(entries) * 5 * 3 and {r.seed for r in runs} == {0, 1, 2}
+    # The preset's own list is the default of the CLI; --methods still narrows it.
+    parser = learn.build_parser()
+    assert learn.select_methods(parser.parse_args(["--preset", "table1"])) == list(preset.methods)
+    assert learn.select_methods(parser.parse_args(["--preset", "table1", "--methods", "sac"])) == ["sac"]

@@ -485,7 +485,8 @@ def build_parser() -> argparse.ArgumentParser:
 def select_methods(args: argparse.Namespace, variants: Iterable[str] = ()) -> list[str]:
     """The methods that ``--methods``, ``--dynamics``, ``--scorings`` and ``--no-sac`` leave, each plain VSMBRL
     method followed by its ``+VARIANT`` for every name of ``variants``; a variant named in ``--methods`` stays alone."""
-    methods = _split(args.methods) or list(METHODS)
+    preset_methods = PRESETS[args.preset].methods if getattr(args, "preset", None) in PRESETS else None
+    methods = _split(args.methods) or list(preset_methods or METHODS)
     dynamics, scorings = _split(args.dynamics), _split(args.scorings)
     for value, allowed, flag in ((dynamics, DYNAMICS, "--dynamics"), (scorings, SCORINGS, "--scorings")):
         if value and not set(value) <= set(allowed):

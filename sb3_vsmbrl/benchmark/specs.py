@@ -131,6 +131,7 @@ class Preset:
     :param vsmbrl_overrides: keyword arguments replacing the YAML's for VSMBRL runs only
     :param ensemble_overrides: ``dynamics_kwargs`` replacing the YAML's for ensemble runs only
     :param description: one line for ``--help`` and the report
+    :param methods: the preset's methods when none are selected; None means every plain method
     """
 
     name: str
@@ -141,6 +142,7 @@ class Preset:
     vsmbrl_overrides: dict[str, Any] = field(default_factory=dict)
     ensemble_overrides: dict[str, Any] = field(default_factory=dict)
     description: str = ""
+    methods: tuple[str, ...] | None = None
 
 
 PRESETS: dict[str, Preset] = {
@@ -200,6 +202,27 @@ PRESETS: dict[str, Preset] = {
         seeds=(0, 1, 2, 3, 4),
         n_eval_episodes=10,
         description="paper settings and budgets (1M steps), every paper env of the YAML, 5 seeds (GPU or cluster)",
+    ),
+    # Every env of the paper's Table I at budgets a CPU machine can finish in days, not months: the exact simulator
+    # (the paper's on-board model) with the three scorings, SAC, and value_sum with the learned ensemble; 3 seeds, as
+    # the paper's three trials. Resumable: finished runs are skipped.
+    "table1": Preset(
+        name="table1",
+        envs=(
+            EnvBudget("InvertedDoublePendulum-v5", 10_000, 1_000),
+            EnvBudget("SparseInvertedDoublePendulum-v5", 10_000, 1_000),
+            EnvBudget("Hopper-v5", 20_000, 2_000),
+            EnvBudget("SparseReacher-v5", 20_000, 2_000),
+            EnvBudget("Walker2d-v5", 30_000, 3_000),
+            EnvBudget("HalfCheetah-v5", 30_000, 3_000),
+            EnvBudget("SparseHopper-v5", 30_000, 3_000),
+            EnvBudget("Ant-v5", 30_000, 3_000),
+            EnvBudget("Humanoid-v5", 30_000, 3_000),
+        ),
+        seeds=(0, 1, 2),
+        n_eval_episodes=5,
+        description="the paper's Table I envs at 10k-30k steps: simulator x 3 scorings, SAC, value_sum-ensemble, 3 seeds",
+        methods=("sac", "value_sum-simulator", "reward_value-simulator", "reward_sum-simulator", "value_sum-ensemble"),
     ),
 }
 
@@ -376,5 +399,5 @@ def plan_runs(
         make_spec(preset, budget, method, seed, n_timesteps, variants)
         for budget in chosen
         for seed in (seeds if seeds is not None else preset.seeds)
-        for method in (methods or METHODS)
+        for method in (methods or preset.methods or METHODS)
     ]
