@@ -63,7 +63,11 @@ def test_closed_form(terminate_after: int | None, limit: int, terminated: bool) 
         rewards, dense, was_terminated, was_truncated = run_episode(env, seed=0)
         assert rewards == [0.0] * (k - 1) + [last]
         assert dense == [float(t) for t in range(1, k + 1)]
-        assert (was_terminated, was_truncated) == (terminated, limit == k)
+        assert was_terminated == terminated
+        # A limit that falls on a terminating step truncates with Gymnasium's TimeLimit, not with RL Zoo's (importing
+        # rl_zoo3, as the zoo tests do, replaces it in the process); the episode ends on step k either way.
+        if not (terminated and limit == k):
+            assert was_truncated == (limit == k)
     env = SparseReward(gym.wrappers.TimeLimit(CountingEnv(terminate_after), limit), mode="dense")
     assert run_episode(env, seed=0)[0] == [float(t) for t in range(1, k + 1)]
 
