@@ -14,6 +14,7 @@ def rollouts(env_id, n_steps, seed=0):
     env = gym.make(env_id)
     rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=seed)
+    env.action_space.seed(seed)
     rows = []
     for i in range(n_steps):
         # Random actions, alternating with full-scale bang-bang ones that topple the body in other ways.
@@ -34,6 +35,14 @@ def rollouts(env_id, n_steps, seed=0):
 def test_termination_matches_env(env_id):
     obs, act, nxt, terminated = rollouts(env_id, 600)
     predicted = get_termination_fn(env_id)(obs, act, nxt).numpy()
+    if env_id == "InvertedDoublePendulum-v5":
+        # The env reads the tip's height from the kinematics of its last sub-step, up to about 3e-5 from the height
+        # of the state it returns: right at the limit the two may differ. Everywhere else they agree.
+        sin1, sin2, cos1, cos2 = nxt[:, 1:5].double().T
+        tip = 0.6 * cos1 + 0.6 * (cos1 * cos2 - sin1 * sin2)
+        clear = ((tip - 1.0).abs() > 1e-4).numpy()
+        assert clear.mean() > 0.95
+        predicted, terminated = predicted[clear], terminated[clear]
     np.testing.assert_array_equal(predicted, terminated)
     if env_id != "Ant-v5":  # the ant rarely falls under random actions; the state test below covers it
         assert terminated.sum() >= 3

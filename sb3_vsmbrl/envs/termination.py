@@ -59,7 +59,9 @@ def inverted_pendulum_v5(obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor
 
 def inverted_double_pendulum_v5(obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
     """InvertedDoublePendulum-v5: obs = [x, sin q1, sin q2, cos q1, cos q2, ...]; ends when the tip height
-    y = 0.6 cos(q1) + 0.6 cos(q1 + q2) is <= 1 (both poles are 0.6 long, hinged at the cart, z = 0)."""
+    y = 0.6 cos(q1) + 0.6 cos(q1 + q2) is <= 1 (both poles are 0.6 long, hinged at the cart, z = 0). The env reads
+    y from the kinematics of its last sub-step, a few 1e-5 away from the returned state's: within that of the limit
+    the two can disagree."""
     sin1, sin2, cos1, cos2 = next_obs[:, 1], next_obs[:, 2], next_obs[:, 3], next_obs[:, 4]
     tip_height = 0.6 * cos1 + 0.6 * (cos1 * cos2 - sin1 * sin2)
     return tip_height <= 1.0
