@@ -13,31 +13,11 @@ from typing import Any
 
 import numpy as np
 import torch as th
-from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_vsmbrl import VSMBRL
-
-
-class EvalCurve(BaseCallback):
-    """Deterministic evaluation every ``eval_freq`` env steps; keeps (steps, mean, std) rows."""
-
-    def __init__(self, eval_env, eval_freq: int, n_eval_episodes: int) -> None:
-        super().__init__()
-        self.eval_env, self.eval_freq, self.n_eval_episodes = eval_env, eval_freq, n_eval_episodes
-        self.rows: list[tuple[int, float, float]] = []
-
-    def evaluate(self) -> None:
-        returns, _ = evaluate_policy(
-            self.model, self.eval_env, n_eval_episodes=self.n_eval_episodes, deterministic=True, return_episode_rewards=True
-        )
-        self.rows.append((self.model.num_timesteps, float(np.mean(returns)), float(np.std(returns))))
-
-    def _on_step(self) -> bool:
-        if self.num_timesteps % self.eval_freq == 0:
-            self.evaluate()
-        return True
+from sb3_vsmbrl.evaluation import PeriodicEvaluation
 
 
 def _pyplot() -> Any:
@@ -100,16 +80,21 @@ def main(argv: list[str] | None = None) -> None:
         seed=args.seed,
         verbose=0,
     )
-    curve = EvalCurve(eval_env, args.eval_freq, args.eval_episodes)
-    curve.init_callback(model)
-    curve.evaluate()
-    print(f"[demo] {args.env}: evaluation return before training: {curve.rows[0][1]:.1f} ± {curve.rows[0][2]:.1f}")
+    rows: list[tuple[int, float, float]] = []
+
+    def evaluate(agent: VSMBRL) -> None:
+        returns, _ = evaluate_policy(
+            agent, eval_env, n_eval_episodes=args.eval_episodes, deterministic=True, return_episode_rewards=True
+        )
+        rows.append((agent.num_timesteps, float(np.mean(returns)), float(np.std(returns))))
+        if len(rows) == 1:
+            print(f"[demo] {args.env}: evaluation return before training: {rows[0][1]:.1f} ± {rows[0][2]:.1f}")
+
     start = time.perf_counter()
-    model.learn(args.timesteps, callback=curve, progress_bar=True)
+    # The benchmark's learning-curve callback: step 0, every eval_freq steps, and the end.
+    model.learn(args.timesteps, callback=PeriodicEvaluation(evaluate, args.eval_freq), progress_bar=True)
     minutes = (time.perf_counter() - start) / 60
-    if curve.rows[-1][0] != model.num_timesteps:
-        curve.evaluate()
-    mean, std = curve.rows[-1][1], curve.rows[-1][2]
+    mean, std = rows[-1][1], rows[-1][2]
     print(f"[demo] evaluation return after {model.num_timesteps} steps ({minutes:.1f} min): {mean:.1f} ± {std:.1f}")
     stats = model.plan_stats
     print(
@@ -119,7 +104,7 @@ def main(argv: list[str] | None = None) -> None:
     model_path = out / f"vsmbrl_{args.env}"
     model.save(model_path)
     png = out / f"learning_curve_{args.env}.png"
-    plot_curve(curve.rows, f"VSMBRL on {args.env} (seed {args.seed})", png)
+    plot_curve(rows, f"VSMBRL on {args.env} (seed {args.seed})", png)
     print(f"[demo] saved {model_path}.zip and {png}")
 
 

@@ -25,6 +25,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from sb3_vsmbrl.scoring import SCORERS
+
 HYPERPARAMS_DIR = Path(__file__).resolve().parent / "hyperparams"
 
 #: Zoo algorithm name -> the packaged YAML it reads when ``-conf`` is not given. Only algorithms the zoo has no file
@@ -35,7 +37,7 @@ ZOO_CONFIGS: dict[str, str] = {"vsmbrl": "vsmbrl.yml"}
 #: Values the ``-optimize`` sampler tries (see :func:`sample_vsmbrl_params`).
 N_TRAJECTORIES = [1, 2, 4, 8, 16]
 HORIZONS = [1, 2, 4, 8]
-SCORINGS = ["value_sum", "reward_sum", "reward_value"]
+SCORINGS = list(SCORERS)
 MODEL_SIZES = {"small": (128, 3), "medium": (200, 4), "large": (256, 4)}
 
 
