@@ -16,11 +16,11 @@ from sb3_vsmbrl.optim import fused_adam_supported
 
 def test_speed_benchmark_writes_finite_figures(tmp_path):
     args = "--env InvertedPendulum-v5 --dynamics ensemble --warmup 160 --block 30 --blocks 1"
-    args += " --n 1 4 --h 1 --n-envs 1 2 --repeats 2 --ab-rounds 2"
+    args += " --n 1 4 --h 4 --n-envs 1 2 --repeats 2 --ab-rounds 2"
     main([*args.split(), "--out", str(tmp_path)])
     result = json.loads((tmp_path / "speed.json").read_text())
     for key in ("latency", "latency_stochastic"):
-        assert {(r["n_envs"], r["N"], r["H"]) for r in result[key]} == {(e, n, 1) for e in (1, 2) for n in (1, 4)}
+        assert {(r["n_envs"], r["N"], r["H"]) for r in result[key]} == {(e, n, 4) for e in (1, 2) for n in (1, 4)}
         assert all(math.isfinite(r["ms"]) and r["ms"] > 0 and r["cpu_ms"] > 0 for r in result[key])
     tp = result["throughput"]
     fused = fused_adam_supported("cpu")
@@ -32,14 +32,17 @@ def test_speed_benchmark_writes_finite_figures(tmp_path):
     assert set(tp["breakdown_ms"]["vsmbrl_ensemble"]) == parts
     assert set(tp["breakdown_ms"]["sac"]) == parts - {"imagined_critic_updates", "model_fit_per_step"}
     for name, part in tp["breakdown_ms"].items():
-        # the rest is what the step's time leaves once the parts are taken out, so the parts add up to the step
+        # timed in place: the parts of a block add up to the block (one block here, so the medians are its figures)
         assert sum(part.values()) == pytest.approx(tp["step_ms"][name])
+        assert all(ms >= 0 for ms in part.values())
         assert set(tp["floor_ms"][name]) == set(part)
         assert all(math.isfinite(ms) and ms >= 0 for ms in tp["floor_ms"][name].values())
         assert all(ms > 0 for ms in tp["matmul_in_situ_ms"][name].values())
     assert tp["flops"]["vsmbrl_ensemble"]["imagined_critic_updates"] > tp["flops"]["vsmbrl_ensemble"]["sac_update"] > 0
     assert tp["step_floor_ms"]["vsmbrl_ensemble"] > tp["step_floor_ms"]["sac"] > 0
     assert all(rate > 0 for rate in result["matmul_peak_gflops"].values())
+    floor = {r["N"]: r for r in result["latency_floor_ms"]}
+    assert floor[4]["flops"] == 4 * floor[1]["flops"] and 0 < floor[1]["float32"] and 0 < floor[4]["bfloat16"]
     for mode in ("deterministic", "stochastic"):
         assert result["profile"][mode]["ops_per_call"] > 0 and result["profile"][mode]["top_tottime"]
     assert "== deterministic" in (tmp_path / "predict_profile.txt").read_text()

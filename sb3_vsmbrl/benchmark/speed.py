@@ -4,9 +4,10 @@ part could reach, predict() latency and its profile, the stacked twin critic A/B
 Throughput: one SAC and one VSMBRL per on-board model, with the packaged YAML's settings for the env, all warmed up
 past ``learning_starts`` and ``model_learning_starts`` in the same process, then timed in alternating blocks of
 ``--block`` env steps (A/B/A/B...), so machine noise hits every method alike; the figure is the ratio of the medians
-of the per-block env-steps/s. Then each part of a step is timed alone (SAC update, the N imagined critic updates,
-predict, what acting adds to it in a training rollout, the model refit spread over ``model_train_freq`` steps) and
-the rest of the step (env step, buffers, callbacks) is the step's time less those parts.
+of the per-block env-steps/s. Within each block the parts of a step are timed in place, by timers on the methods
+``learn`` calls: SAC's update, the N imagined critic updates, predict (as a training rollout calls it: the plan, its
+imagined transitions into D1 and its logging), what acting adds to it, the model refit (one per block of
+``model_train_freq`` steps); the rest of the block's time (env step, buffers, callbacks) is the last part.
 
 Floors. Arithmetically every part is a list of matmuls. A linear layer of ``i`` -> ``o`` features on ``b`` rows is,
 forward, one (b, i) @ (i, o) product; backward, the weight gradient (i, b) @ (b, o) and, unless its input needs no
@@ -226,8 +227,9 @@ def _key(gemm: Gemm) -> str:
     return "x".join(str(d) for d in gemm)
 
 
-def gemm_ms(gemms: Iterable[Gemm], dtype: th.dtype = th.float32, round_s: float = 2e-3, rounds: int = 5) -> dict[Gemm, float]:
-    """Median ms of one ``th.matmul`` per distinct shape, contiguous operands, in ``dtype``."""
+def gemm_ms(gemms: Iterable[Gemm], dtype: th.dtype = th.float32, round_s: float = 2e-3, rounds: int = 7) -> dict[Gemm, float]:
+    """ms of one ``th.matmul`` per distinct shape, contiguous operands, in ``dtype``: the fastest of ``rounds`` rounds
+    (other processes on the machine only ever add time, and a floor is the best the machine does)."""
     times = {}
     for gemm in sorted(set(gemms)):
         g, m, k, n = gemm
@@ -244,7 +246,7 @@ def gemm_ms(gemms: Iterable[Gemm], dtype: th.dtype = th.float32, round_s: float 
             for _ in range(reps):
                 th.matmul(a, b)
             per_round.append((time.perf_counter() - begin) / reps)
-        times[gemm] = 1e3 * float(np.median(per_round))
+        times[gemm] = 1e3 * min(per_round)
     return times
 
 
@@ -272,45 +274,80 @@ def _yaml_settings(env_id: str) -> tuple[dict[str, Any], dict[str, Any]]:
     return sac, vsmbrl
 
 
-def breakdown(model: SAC, repeats: int) -> dict[str, float]:
-    """Where one env step of a warmed-up SAC or VSMBRL goes, in ms: the parts timed one by one.
+class _Timer:
+    """Adds the wall time of every call of ``owner.name`` to ``totals[name]``, as an instance attribute over the
+    method (so the algorithm's own ``self.name(...)`` calls go through it) until :meth:`remove`."""
 
-    ``acting_bookkeeping`` is what a training rollout's action costs beyond ``predict``: SB3's ``_sample_action``
-    (and for VSMBRL the imagined transitions into D1, the plan's counters and logging, the simulator's env state).
-    """
-    obs = np.asarray(model._last_obs)
-    parts = {"sac_update": _median_ms(lambda: SAC.train(model, 1, model.batch_size), repeats)}
+    def __init__(self, owner: Any, name: str, totals: dict[str, float]) -> None:
+        self.owner, self.name, self.totals = owner, name, totals
+        self.fn = getattr(owner, name)
+        setattr(owner, name, self)
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        begin = time.perf_counter()
+        try:
+            return self.fn(*args, **kwargs)
+        finally:
+            self.totals[self.name] += time.perf_counter() - begin
+
+    def remove(self) -> None:
+        delattr(self.owner, self.name)
+
+
+def _timers(model: SAC, totals: dict[str, float]) -> list[_Timer]:
+    """Timers on what a step of ``learn`` calls: ``train`` (SAC's update, and VSMBRL's imagined updates within it),
+    ``_sample_action`` (acting) and the ``predict`` within it, the on-board model's ``fit``."""
+    timers = [_Timer(model, name, totals) for name in ("train", "_sample_action", "predict")]
     if isinstance(model, VSMBRL):
-        per_step = model.n_imagined_updates(1)  # imagined critic updates per SAC update, as train() makes them now
-        parts["imagined_critic_updates"] = _median_ms(
-            lambda: model._train_critic_imagined(per_step, model.imagined_batch_size or model.batch_size), repeats
-        )
-    parts["predict"] = _median_ms(lambda: model.predict(obs, deterministic=False), repeats)
-    acting = _median_ms(lambda: model._sample_action(model.learning_starts, model.action_noise, model.n_envs), repeats)
-    parts["acting_bookkeeping"] = max(acting - parts["predict"], 0.0)
-    if isinstance(model, VSMBRL):
-        assert model.dynamics_model is not None
-        # One refit every model_train_freq steps, spread over those steps.
-        fit = _median_ms(lambda: model.dynamics_model.fit(model.replay_buffer), 3)  # type: ignore[union-attr]
-        parts["model_fit_per_step"] = fit / model.model_train_freq
+        timers.append(_Timer(model, "_train_critic_imagined", totals))
+        if model.dynamics_model is not None:
+            timers.append(_Timer(model.dynamics_model, "fit", totals))
+    return timers
+
+
+def _parts(totals: dict[str, float], seconds: float, steps: int) -> dict[str, float]:
+    """One block's totals -> ms per env step of each part; the rest is the block's time less the parts."""
+    per_step = {name: 1e3 * t / steps for name, t in totals.items()}
+    parts = {"sac_update": per_step["train"] - per_step.get("_train_critic_imagined", 0.0)}
+    if "_train_critic_imagined" in per_step:
+        parts["imagined_critic_updates"] = per_step["_train_critic_imagined"]
+    parts["predict"] = per_step["predict"]
+    parts["acting_bookkeeping"] = per_step["_sample_action"] - per_step["predict"]
+    if "fit" in per_step:
+        parts["model_fit_per_step"] = per_step["fit"]
+    parts["env_step_and_rest"] = 1e3 * seconds / steps - sum(parts.values())
     return parts
 
 
 #: The torch operators that are matmuls (``linear`` and ``matmul`` reach one of these).
-MATMUL_OPS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm")
+MATMUL_OPS = ("mm", "addmm", "bmm", "baddbmm")
+
+
+class _MatmulTime(TorchDispatchMode):
+    """Adds up the wall time of the matmul kernels that run under it, backward passes included."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.seconds = 0.0
+
+    def __torch_dispatch__(self, func: Any, types: Any, args: Any = (), kwargs: Any = None) -> Any:
+        if func.overloadpacket.__name__ not in MATMUL_OPS:
+            return func(*args, **(kwargs or {}))
+        begin = time.perf_counter()
+        out = func(*args, **(kwargs or {}))
+        self.seconds += time.perf_counter() - begin
+        return out
 
 
 def matmul_in_situ_ms(fn: Callable[[], Any], repeats: int) -> float:
-    """ms per call that ``fn``'s matmul kernels take where they run (self time in torch's profiler): against the
-    floor, how much slower the same matmuls are inside the real computation; the rest of the part's time is
-    everything else (elementwise ops, the optimizer, autograd, Python)."""
-    from torch.profiler import ProfilerActivity, profile
-
+    """ms per call that ``fn``'s matmul kernels take where they run: against the floor, how much slower the same
+    matmuls are inside the real computation; the rest of the part's time is everything else (elementwise ops, the
+    optimizer, autograd, Python)."""
     fn()
-    with profile(activities=[ProfilerActivity.CPU]) as prof:
+    with _MatmulTime() as timer:
         for _ in range(repeats):
             fn()
-    return sum(e.self_cpu_time_total for e in prof.key_averages() if e.key in MATMUL_OPS) / 1e3 / repeats
+    return 1e3 * timer.seconds / repeats
 
 
 def in_situ(model: SAC, repeats: int = 5) -> dict[str, float]:
@@ -390,10 +427,11 @@ def matmul_peak(dtypes: Sequence[th.dtype] = (th.float32, th.bfloat16), size: in
 
 
 def throughput(
-    env_id: str, dynamics: list[str], warmup: int, block: int, n_blocks: int, device: str, seed: int, repeats: int = 20
+    env_id: str, dynamics: list[str], warmup: int, block: int, n_blocks: int, device: str, seed: int, repeats: int = 5
 ) -> dict[str, Any]:
-    """Per-block env-steps/s of SAC and of VSMBRL with each on-board model (the YAML's settings), alternating blocks;
-    then each model's per-part breakdown of a step and the floors of the parts."""
+    """Per-block env-steps/s of SAC and of VSMBRL with each on-board model (the YAML's settings), alternating blocks,
+    and where each block's time went (:func:`_parts`, timed in place, median over the blocks); then the matmuls' time
+    where they run and the floors of the parts."""
     sac_params, vsmbrl_params = _yaml_settings(env_id)
     start: dict[str, Any] = dict(learning_starts=warmup // 2)
     models: dict[str, Any] = {
@@ -423,17 +461,31 @@ def throughput(
     for model in models.values():
         model.learn(warmup)
     rates: dict[str, list[float]] = {name: [] for name in models}
+    blocks: dict[str, list[dict[str, float]]] = {name: [] for name in models}
     for _ in range(n_blocks):
         for name, model in models.items():
+            totals: dict[str, float] = dict.fromkeys(
+                ("train", "_sample_action", "predict", "_train_critic_imagined", "fit"), 0.0
+            )
+            timers = _timers(model, totals)
             begin = time.perf_counter()
-            model.learn(block, reset_num_timesteps=False)
-            rates[name].append(block / (time.perf_counter() - begin))
+            try:
+                model.learn(block, reset_num_timesteps=False)
+            finally:
+                seconds = time.perf_counter() - begin
+                for timer in timers:
+                    timer.remove()
+            rates[name].append(block / seconds)
+            timed = {timer.name for timer in timers}
+            blocks[name].append(_parts({k: v for k, v in totals.items() if k in timed}, seconds, block))
     medians = {name: float(np.median(r)) for name, r in rates.items()}
     steps_ms = {name: 1e3 / rate for name, rate in medians.items()}
-    parts = {name: breakdown(model, repeats) for name, model in models.items() if name != "sac_fused_adam"}
-    for name, part in parts.items():
-        part["env_step_and_rest"] = steps_ms[name] - sum(part.values())
-    matmuls = {name: in_situ(models[name]) for name in parts}
+    parts = {
+        name: {part: float(np.median([b[part] for b in per_block])) for part in per_block[0]}
+        for name, per_block in blocks.items()
+        if name != "sac_fused_adam"
+    }
+    matmuls = {name: in_situ(models[name], repeats) for name in parts}
     measured = {name: models[name] for name in parts}
     settings = {
         name: {
@@ -537,6 +589,19 @@ def op_cost_us(repeats: int = 20000) -> float:
             th.add(a, b)
         rounds.append((time.perf_counter() - begin) / (repeats // 5))
     return 1e6 * float(np.median(rounds))
+
+
+def latency_floor(model: VSMBRL, ns: Sequence[int], horizon: int) -> list[dict[str, float]]:
+    """The floor of one plan on one env per N (its matmuls timed alone, fp32 and bf16) and its FLOPs."""
+    rows = []
+    for n in ns:
+        gemms = predict_gemms(model, n, horizon, with_ensemble=ensemble_layers(model) is not None)
+        row = {"N": n, "H": horizon, "flops": float(gemm_flops(gemms))}
+        for dtype in (th.float32, th.bfloat16):
+            times = gemm_ms(gemms, dtype)
+            row[str(dtype).removeprefix("torch.")] = sum(times[g] for g in gemms)
+        rows.append(row)
+    return rows
 
 
 def profile_predict(model: VSMBRL, calls: int = 200, top: int = 15) -> dict[str, Any]:
@@ -819,7 +884,7 @@ def _throughput_markdown(tp: dict[str, Any]) -> list[str]:
     lines.append("")
     for name, parts in tp.get("breakdown_ms", {}).items():
         summary = ", ".join(f"{part} {ms:.2f}" for part, ms in parts.items())
-        lines.append(f"Per env step, ms (median, each part timed alone), {name}: {summary}")
+        lines.append(f"Per env step, ms (median over the blocks, timed in place), {name}: {summary}")
     lines.append("")
     if "floor_ms" not in tp:
         return lines
@@ -883,6 +948,16 @@ def markdown(result: dict[str, Any]) -> str:
             ]
     if "latency" in result:
         lines += _latency_table(result["latency"], "predict() latency, ms (median), deterministic")
+    if "latency_floor_ms" in result:
+        floor = {r["N"]: r for r in result["latency_floor_ms"]}
+        cells = ", ".join(
+            f"N={n}: {r['float32']:.2f} fp32, {r['bfloat16']:.2f} bf16 ({r['flops'] / 1e6:.0f} MFLOPs)"
+            for n, r in floor.items()
+        )
+        lines += [f"Floor of one plan, one env, H={result['latency_floor_ms'][0]['H']} (its matmuls timed alone), ms: {cells}"]
+        if 4 in floor and 256 in floor:
+            lines.append(f"floor(N=256) / floor(N=4), fp32: {floor[256]['float32'] / floor[4]['float32']:.1f}")
+        lines.append("")
     if "latency_stochastic" in result:
         lines += _latency_table(result["latency_stochastic"], "predict() latency, ms (median), stochastic")
     if "profile" in result:
@@ -978,6 +1053,8 @@ def main(argv: list[str] | None = None) -> None:
         result["latency"] = rows[True]
         if False in rows:
             result["latency_stochastic"] = rows[False]
+        if 4 in args.h:
+            result["latency_floor_ms"] = latency_floor(model, args.n, 4)
         if "profile" not in args.skip:
             result["profile"] = profile_predict(model)
             (out / "predict_profile.txt").write_text(
