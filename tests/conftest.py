@@ -24,4 +24,5 @@ def tiny() -> dict:
         policy_kwargs=dict(net_arch=[32, 32]),
         dynamics_kwargs=dict(n_members=3, n_elites=2, hidden_size=32, n_layers=2, max_epochs=2, batch_size=64),
         imagined_buffer_size=2000,
+        imagined_warmup=0,
     )

@@ -28,10 +28,13 @@ Hopper-v5: &paper
   q_reduction: min
   dynamics: ensemble
   # On-board model (the constructor's defaults, written out): refit on the real data (D2) every 250 steps;
-  # imagined transitions (D1) feed N extra critic updates per SAC update
+  # imagined transitions (D1) feed N extra critic updates per SAC update. D1 holds the newest 10000, about two
+  # refit periods (N(H+1) = 20 per step), and the imagined updates ramp up over the 2000 steps after the first
+  # fit: both measured against the paper-like 100000 / 0 in docs/benchmarks.md
   model_learning_starts: 1000
   model_train_freq: 250
-  imagined_buffer_size: 100000
+  imagined_buffer_size: 10000
+  imagined_warmup: 2000
   dynamics_kwargs:
     n_members: 7
     n_elites: 5

@@ -139,11 +139,13 @@ class VSMBRL(SAC):
     :param model_learning_starts: env steps of real data before the learned model is first trained; until then
         ``predict`` acts with the SAC policy
     :param model_train_freq: train the learned model every this many env steps
-    :param imagined_buffer_size: capacity of D1
+    :param imagined_buffer_size: capacity of D1; the default keeps about two model refit periods of imagined data
+        (N(H+1) = 20 transitions per step, a refit every 250 steps), so the critic trains on the recent models only
     :param imagined_updates_per_step: critic updates from D1 per SAC gradient step; None means N (the paper)
     :param imagined_batch_size: minibatch size of those updates; None means ``batch_size``
     :param imagined_warmup: env steps after the model's first fit over which the imagined updates per SAC update
-        ramp up linearly from 0 to ``imagined_updates_per_step``; 0 starts them all at once (the paper)
+        ramp up linearly from 0 to ``imagined_updates_per_step``, so the first, poor models teach the critic
+        little; 0 starts them all at once (the paper). Defaults measured in docs/benchmarks.md
     :param common_noise: common random numbers: the N candidates of an env share the policy noise of a_1..a_H and
         the model's draws, so they differ by their first action (see :func:`sb3_vsmbrl.planning.shoot`); False
         draws independent noise for every candidate and step
@@ -189,10 +191,10 @@ class VSMBRL(SAC):
         q_reduction: str = "min",
         model_learning_starts: int = 1000,
         model_train_freq: int = 250,
-        imagined_buffer_size: int = 100_000,
+        imagined_buffer_size: int = 10_000,
         imagined_updates_per_step: int | None = None,
         imagined_batch_size: int | None = None,
-        imagined_warmup: int = 0,
+        imagined_warmup: int = 2_000,
         common_noise: bool = True,
         termination_fn: TerminationFn | None = None,
         env_id: str | None = None,
