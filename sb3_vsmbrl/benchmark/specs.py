@@ -156,7 +156,12 @@ PRESETS: dict[str, Preset] = {
         n_eval_episodes=2,
         overrides=dict(learning_starts=40, batch_size=32, buffer_size=5_000, policy_kwargs=dict(net_arch=[32, 32])),
         vsmbrl_overrides=dict(
-            n_trajectories=2, horizon=2, model_learning_starts=64, model_train_freq=48, imagined_buffer_size=2_000, imagined_warmup=0
+            n_trajectories=2,
+            horizon=2,
+            model_learning_starts=64,
+            model_train_freq=48,
+            imagined_buffer_size=2_000,
+            imagined_warmup=0,
         ),
         ensemble_overrides=dict(n_members=3, n_elites=2, hidden_size=32, n_layers=2, max_epochs=2, batch_size=64),
         description="harness check: one sparse env, 160 steps, tiny networks, N=2, H=2 (seconds per run)",
