@@ -37,7 +37,9 @@ def test_speed_benchmark_writes_finite_figures(tmp_path):
         assert all(ms >= 0 for ms in part.values())
         assert set(tp["floor_ms"][name]) == set(part)
         assert all(math.isfinite(ms) and ms >= 0 for ms in tp["floor_ms"][name].values())
-        assert all(ms > 0 for ms in tp["matmul_in_situ_ms"][name].values())
+        # (the imagined updates may not run yet in so short a run: D1 fills only with live imagined steps)
+        assert all(math.isfinite(ms) and ms >= 0 for ms in tp["matmul_in_situ_ms"][name].values())
+        assert tp["matmul_in_situ_ms"][name]["sac_update"] > 0
     assert tp["flops"]["vsmbrl_ensemble"]["imagined_critic_updates"] > tp["flops"]["vsmbrl_ensemble"]["sac_update"] > 0
     assert tp["step_floor_ms"]["vsmbrl_ensemble"] > tp["step_floor_ms"]["sac"] > 0
     assert all(rate > 0 for rate in result["matmul_peak_gflops"].values())

@@ -267,11 +267,13 @@ def physics_ms(env_id: str, repeats: int = 200) -> float:
 # ---------------------------------------------------------------------------------------------------- throughput
 def _yaml_settings(env_id: str) -> tuple[dict[str, Any], dict[str, Any]]:
     """SAC's and VSMBRL's constructor arguments from the packaged YAML, less the budget, the policy, the on-board
-    model and ``model_learning_starts`` (the benchmark's own)."""
+    model and ``model_learning_starts`` (the benchmark's own), with ``imagined_warmup=0``: the benchmark times the
+    steady state, all N imagined updates per SAC update from the first fit on, which a run reaches once the ramp of
+    the imagined updates (the YAML's or the constructor's ``imagined_warmup`` steps) is over."""
     drop = ("n_timesteps", "policy", "dynamics", "model_learning_starts", "learning_starts")
     sac = {k: v for k, v in load_hyperparams("sac", env_id).items() if k not in drop}
     vsmbrl = {k: v for k, v in load_hyperparams("vsmbrl", env_id).items() if k not in drop}
-    return sac, vsmbrl
+    return sac, {**vsmbrl, "imagined_warmup": 0}
 
 
 class _Timer:
@@ -493,7 +495,7 @@ def throughput(
             for key in ("n_trajectories", "horizon", "model_train_freq", "batch_size", "tau", "gamma")
             if hasattr(model, key)
         }
-        | {"imagined_updates_per_step": model.n_imagined_updates(1)}
+        | {"imagined_updates_per_step": model.n_imagined_updates(1), "imagined_buffer_size": model.imagined_buffer_size}
         for name, model in measured.items()
         if isinstance(model, VSMBRL)
     }
