@@ -93,7 +93,7 @@ def _replayed_sample(ens, obs, act, noise):
     return (mean[member, rows] + (0.5 * logvar[member, rows]).exp() * rows_noise[:, 1:]) * ens.out_std + ens.out_mean
 
 
-@pytest.mark.parametrize("groups", [1, 2, 7])
+@pytest.mark.parametrize("groups", [1, 2, 7, 70])
 def test_ts1_uses_the_elites_exactly(groups):
     """sample() must equal running the chosen elite's own network on each row, for one draw shared by all rows,
     a few groups (one elite per group, gathered weights) and one draw per row (every elite, then a gather), and
@@ -106,7 +106,7 @@ def test_ts1_uses_the_elites_exactly(groups):
     ens.in_std.copy_(th.rand(5) + 0.5)
     ens.out_mean.copy_(th.randn(4))
     ens.out_std.copy_(th.rand(4) + 0.5)
-    obs, act = th.randn(14, 3), th.randn(14, 2)
+    obs, act = th.randn(140, 3), th.randn(140, 2)
     noise = th.randn(groups, 1 + 4, generator=th.Generator().manual_seed(5))
     for _ in range(2):
         delta, reward = ens.sample(obs, act, noise)

@@ -34,6 +34,8 @@ class PlannerPolicy(BasePolicy):
         self._plan = plan
 
     def set_training_mode(self, mode: bool) -> None:
+        if mode is self.training and mode is self.policy.training:
+            return  # (every predict asks for eval mode; the modules' walk costs about 0.2 ms)
         self.policy.set_training_mode(mode)
         self.training = mode
 
