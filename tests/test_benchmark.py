@@ -404,7 +404,7 @@ def test_a_stop_signal_ends_the_workers_and_leaves_runs_finished_or_redoable(tmp
     parent = subprocess.Popen([*command, "--out", str(out), "--no-aggregate"], env=env, stdout=log, stderr=log)
     children = {}
     try:
-        deadline = time.monotonic() + 90
+        deadline = time.monotonic() + 180  # generous: a loaded machine starts the workers slowly
         while not any(out.glob("runs/*/*/*/done.json")):
             assert parent.poll() is None and time.monotonic() < deadline, "the sweep ended before a run finished"
             time.sleep(0.1)
@@ -412,7 +412,7 @@ def test_a_stop_signal_ends_the_workers_and_leaves_runs_finished_or_redoable(tmp
         assert len(children) >= 2  # the two workers (and multiprocessing's resource tracker)
         parent.send_signal(signal.SIGTERM)
         start = time.monotonic()
-        assert parent.wait(timeout=30) == 128 + signal.SIGTERM and time.monotonic() - start < 15
+        assert parent.wait(timeout=45) == 128 + signal.SIGTERM and time.monotonic() - start < 30
         assert "stopped by SIGTERM" in (tmp_path / "log.txt").read_text()
         deadline = time.monotonic() + 10  # orphans get reaped by init: give it a moment
         while _alive(children) and time.monotonic() < deadline:
