@@ -36,7 +36,12 @@ def algorithm_class(name: str) -> type[BaseAlgorithm]:
         for attr in getattr(module, "__all__", dir(module)):
             if attr.lower() == name.lower():
                 return getattr(module, attr)
-    raise ValueError(f"algo={name!r} is neither VSMBRL nor an algorithm of stable_baselines3 or sb3_contrib")
+    try:
+        importlib.import_module("sb3_contrib")
+        hint = ""
+    except ImportError:
+        hint = ' (sb3_contrib is not installed: pip install "sb3-vsmbrl[cassie]" for its algorithms)'
+    raise ValueError(f"algo={name!r} is neither VSMBRL nor an algorithm of stable_baselines3 or sb3_contrib{hint}")
 
 
 def load_expert(

@@ -1,8 +1,8 @@
 """The paper's learning comparison: ``python -m sb3_vsmbrl.benchmark learn --preset cpu``.
 
-A sweep is the product env ids x methods x seeds. A method is plain SB3 SAC (``sac``, from ``hyperparams/sac.yml``)
+A sweep is the product env ids x methods x seeds. A method is plain SB3 SAC (``sac``, from ``sb3_vsmbrl/hyperparams/sac.yml``)
 or VSMBRL with one scoring and one on-board model (``value_sum-ensemble`` ... ``reward_sum-simulator``, from
-``hyperparams/vsmbrl.yml``). Every run is an independent job: it trains with the YAML's settings (a preset may
+``sb3_vsmbrl/hyperparams/vsmbrl.yml``). Every run is an independent job: it trains with the YAML's settings (a preset may
 override the budget and, for ``smoke`` only, shrink the networks), evaluates the deterministic policy every
 ``eval_freq`` steps on the dense reward (sparse ids are scored on the dense reward, as in the paper), and writes
 

@@ -377,7 +377,10 @@ def budget_ratio(summaries: Sequence[Summary], paper: PaperResults) -> float:
 
 def plot_curves(curves: Sequence[Curve], env_id: str, path: Path) -> Path:
     """Learning curves of one env: one panel per on-board model, mean over seeds with a ±std band, SAC in each."""
-    import matplotlib
+    try:
+        import matplotlib
+    except ImportError as error:
+        raise ImportError('the learning curves need matplotlib: pip install "sb3-vsmbrl[plots]" (or [bench])') from error
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
