@@ -11,6 +11,7 @@ import abc
 import inspect
 from typing import Any, NamedTuple
 
+import numpy as np
 import torch as th
 
 
@@ -66,6 +67,11 @@ class OnboardModel(abc.ABC):
         """Offer the training VecEnv's own state for the next :meth:`reset`, whose observations will be ``obs``
         (B, S), each repeated once per candidate; the agent calls it before every planning call of ``learn``. A model
         that plans from observations alone ignores it."""
+
+
+def is_int(value: Any) -> bool:
+    """An integer setting (numpy integers count; a bool does not)."""
+    return not isinstance(value, bool) and isinstance(value, (int, np.integer))
 
 
 def unknown_arguments(cls: type, kwargs: dict[str, Any], fixed: tuple[str, ...]) -> tuple[list[str], list[str]]:

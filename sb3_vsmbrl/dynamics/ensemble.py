@@ -16,7 +16,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from sb3_vsmbrl.cache import VersionCache
-from sb3_vsmbrl.dynamics.base import ModelStep, OnboardModel
+from sb3_vsmbrl.dynamics.base import ModelStep, OnboardModel, is_int
 from sb3_vsmbrl.envs.termination import TerminationFn
 from sb3_vsmbrl.optim import fused_adam_supported
 
@@ -241,7 +241,7 @@ class EnsembleDynamics(OnboardModel):
             max_train_samples=1 if max_train_samples is None else max_train_samples,
         )
         for name, value in integers.items():
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+            if not is_int(value) or value < 1:
                 raise ValueError(f"dynamics_kwargs: {name} must be an integer >= 1, got {value!r}")
         for name, number, low_ok in (("learning_rate", learning_rate, False), ("weight_decay", weight_decay, True)):
             if isinstance(number, bool) or not isinstance(number, (int, float)) or not (number >= 0 if low_ok else number > 0):

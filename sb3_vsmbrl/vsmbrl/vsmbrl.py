@@ -20,7 +20,7 @@ from torch.nn import functional as F
 
 from sb3_vsmbrl.buffers import ImaginedReplayBuffer
 from sb3_vsmbrl.dynamics import DYNAMICS
-from sb3_vsmbrl.dynamics.base import OnboardModel, check_kwargs
+from sb3_vsmbrl.dynamics.base import OnboardModel, check_kwargs, is_int
 from sb3_vsmbrl.envs.termination import TerminationFn, get_termination_fn, nondefault_kwargs
 from sb3_vsmbrl.optim import fused_adam_supported
 from sb3_vsmbrl.planning import Plan, PolicyFn, ValueFn, shoot
@@ -75,30 +75,56 @@ def _check_spaces(observation_space: spaces.Space, action_space: spaces.Space) -
         )
 
 
-def _is_int(value: Any) -> bool:
-    return not isinstance(value, bool) and isinstance(value, (int, np.integer))
+#: VSMBRL's own constructor arguments that :func:`check_settings` checks (with SAC's ``gamma``, ``batch_size``,
+#: ``use_sde``); the constructor passes its arguments, ``_setup_model`` the attributes of the same names.
+SETTINGS = (
+    "n_trajectories",
+    "horizon",
+    "gamma",
+    "batch_size",
+    "scoring",
+    "dynamics",
+    "q_reduction",
+    "model_learning_starts",
+    "model_train_freq",
+    "imagined_buffer_size",
+    "imagined_updates_per_step",
+    "imagined_batch_size",
+    "imagined_warmup",
+    "planning",
+    "use_sde",
+    "termination_fn",
+    "common_noise",
+)
 
 
 def check_settings(**settings: Any) -> None:
-    """Check VSMBRL's own settings; run by the constructor and again by ``_setup_model`` (so ``load`` with
-    overrides checks them too).
+    """Check VSMBRL's own settings (the names of :data:`SETTINGS`); run by the constructor and again by
+    ``_setup_model`` (so ``load`` with overrides checks them too).
 
     :raises ValueError: naming the argument
     """
-    for name, low in (("n_trajectories", 1), ("horizon", 0), ("model_learning_starts", 0), ("model_train_freq", 1)):
+    for name, low in (
+        ("n_trajectories", 1),
+        ("horizon", 0),
+        ("model_learning_starts", 0),
+        ("model_train_freq", 1),
+        ("imagined_buffer_size", 1),
+        ("imagined_warmup", 0),
+    ):
         value = settings[name]
-        if not _is_int(value) or value < low:
+        if not is_int(value) or value < low:
             raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
-    for name, low in (("imagined_buffer_size", 1), ("imagined_batch_size", 1), ("imagined_warmup", 0)):
-        value = settings[name]
-        if not _is_int(value) or value < low:
-            raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    # None means SAC's batch_size, checked the same way since the imagined updates use it then.
+    batch = settings["batch_size"] if settings["imagined_batch_size"] is None else settings["imagined_batch_size"]
+    if not is_int(batch) or batch < 1:
+        raise ValueError(f"imagined_batch_size must be an integer >= 1, got {batch!r}")
     per_step = settings["imagined_updates_per_step"]
-    if per_step is not None and (not _is_int(per_step) or per_step < 0):
+    if per_step is not None and (not is_int(per_step) or per_step < 0):
         raise ValueError(f"imagined_updates_per_step must be None or an integer >= 0, got {per_step!r}")
-    if settings["imagined_batch_size"] > settings["imagined_buffer_size"]:
+    if batch > settings["imagined_buffer_size"]:
         raise ValueError(
-            f"imagined_batch_size={settings['imagined_batch_size']} is larger than imagined_buffer_size="
+            f"imagined_batch_size={batch} is larger than imagined_buffer_size="
             f"{settings['imagined_buffer_size']}: D1 could never fill a minibatch and no imagined update would run"
         )
     gamma = settings["gamma"]
@@ -208,24 +234,8 @@ class VSMBRL(SAC):
         _init_setup_model: bool = True,
     ):
         # Every check runs before SAC builds anything, so bad input costs nothing.
-        check_settings(
-            n_trajectories=n_trajectories,
-            horizon=horizon,
-            gamma=gamma,
-            scoring=scoring,
-            dynamics=dynamics,
-            q_reduction=q_reduction,
-            model_learning_starts=model_learning_starts,
-            model_train_freq=model_train_freq,
-            imagined_buffer_size=imagined_buffer_size,
-            imagined_updates_per_step=imagined_updates_per_step,
-            imagined_batch_size=imagined_batch_size if imagined_batch_size is not None else batch_size,
-            imagined_warmup=imagined_warmup,
-            planning=planning,
-            use_sde=use_sde,
-            termination_fn=termination_fn,
-            common_noise=common_noise,
-        )
+        arguments = locals()
+        check_settings(**{name: arguments[name] for name in SETTINGS})
         if isinstance(env, str):
             env_id = env_id or env
             env = maybe_make_env(env, verbose)
@@ -283,29 +293,9 @@ class VSMBRL(SAC):
             self._setup_model()
 
     # ------------------------------------------------------------------ setup
-    def _settings(self) -> dict[str, Any]:
-        return dict(
-            n_trajectories=self.n_trajectories,
-            horizon=self.horizon,
-            gamma=self.gamma,
-            scoring=self.scoring,
-            dynamics=self.dynamics,
-            q_reduction=self.q_reduction,
-            model_learning_starts=self.model_learning_starts,
-            model_train_freq=self.model_train_freq,
-            imagined_buffer_size=self.imagined_buffer_size,
-            imagined_updates_per_step=self.imagined_updates_per_step,
-            imagined_batch_size=self.imagined_batch_size if self.imagined_batch_size is not None else self.batch_size,
-            imagined_warmup=self.imagined_warmup,
-            planning=self.planning,
-            use_sde=self.use_sde,
-            termination_fn=self.termination_fn,
-            common_noise=self.common_noise,
-        )
-
     def _setup_model(self) -> None:
         # Again here: ``load(path, **overrides)`` sets attributes without going through the constructor.
-        check_settings(**self._settings())
+        check_settings(**{name: getattr(self, name) for name in SETTINGS})
         super()._setup_model()
         if self.planning:
             self._fuse_adam()
@@ -591,8 +581,8 @@ class VSMBRL(SAC):
         ``imagined_updates_per_step``, ramped up over ``imagined_warmup`` env steps after the model's first fit."""
         per_step = self.n_trajectories if self.imagined_updates_per_step is None else self.imagined_updates_per_step
         if self.imagined_warmup > 0:
-            since = -1 if self._first_model_fit is None else self.num_timesteps - self._first_model_fit
-            share = min(max(since, 0) / self.imagined_warmup, 1.0)
+            since = 0 if self._first_model_fit is None else max(self.num_timesteps - self._first_model_fit, 0)
+            share = min(since / self.imagined_warmup, 1.0)
             return round(per_step * gradient_steps * share)
         return per_step * gradient_steps
 
@@ -707,8 +697,7 @@ def _check_is_vsmbrl_zip(path: Any) -> None:
         if isinstance(path, io.IOBase) and path.seekable():
             path.seek(0)
     if "n_trajectories" not in data:
-        policy = data.get("policy_class", {}).get(":serialized:", "") if isinstance(data.get("policy_class"), dict) else ""
         raise ValueError(
-            f"path: {path} is not a VSMBRL model (it has no planner settings; saved by another SB3 algorithm"
-            f"{', e.g. SAC' if policy else ''}): load it with that algorithm's load()"
+            f"path: {path} is not a VSMBRL model (it has no planner settings: saved by another SB3 algorithm, e.g. "
+            "SAC): load it with that algorithm's load()"
         )
