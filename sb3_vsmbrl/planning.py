@@ -106,7 +106,7 @@ def shoot(
     B, N, H, A = obs.shape[0], n_candidates, horizon, action_dim
     Bn, Nc = 1 if batch_invariant else B, 1 if common_noise else N
     R = model.noise_dim
-    eps0 = _rows(_draw(generator, obs, Bn, N, A), B, N)  # (M, A) a_0 noise, per candidate
+    eps0 = _draw(generator, obs, Bn, N, A)  # (B', N, A) a_0 noise, per candidate
     eps = _draw(generator, obs, H, Bn, Nc, A)  # (H, B', N', A) noise of a_1..a_H
     model_noise = _draw(generator, obs, H + 1, Bn, Nc, R) if R > 0 else None  # (H+1, B', N', R)
     s0 = obs.repeat_interleave(N, dim=0)  # (M, S), rows b*N .. b*N + N-1 belong to env b
@@ -118,9 +118,7 @@ def shoot(
     steps: list[tuple[th.Tensor, ...]] = []
     policy_first = policy_mean = None
     for t in range(H + 1):
-        noise = eps0 if t == 0 else _rows(eps[t - 1], B, N)  # (G, A), G in {1, B, M}
-        if noise.shape[0] != B * N:
-            noise = noise.repeat_interleave(B * N // noise.shape[0], dim=0)  # (M, A)
+        noise = (eps0 if t == 0 else eps[t - 1]).expand(B, N, A).reshape(B * N, A)  # (M, A)
         sampled, mean = policy_fn(s, noise)  # (M, A) each
         if include_mean and common_noise and t > 0:
             a = mean  # the mean policy continues every candidate, so they differ by a_0 alone

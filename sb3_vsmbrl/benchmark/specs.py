@@ -145,6 +145,13 @@ class Preset:
     methods: tuple[str, ...] | None = None
 
 
+#: The Table I envs of the ``cpu`` preset, which the ``table1`` preset runs at the same budgets.
+_CPU_TABLE1_ENVS = (
+    EnvBudget("InvertedDoublePendulum-v5", 10_000, 1_000),
+    EnvBudget("SparseInvertedDoublePendulum-v5", 10_000, 1_000),
+    EnvBudget("Hopper-v5", 20_000, 2_000),
+)
+
 PRESETS: dict[str, Preset] = {
     # Tiny networks and a few hundred steps: past learning_starts and model_learning_starts, so SAC's updates, the
     # model fits, the planner and the imagined critic updates all run. A harness check, not a result.
@@ -172,9 +179,7 @@ PRESETS: dict[str, Preset] = {
         name="cpu",
         envs=(
             EnvBudget("InvertedPendulum-v5", 5_000, 500),
-            EnvBudget("InvertedDoublePendulum-v5", 10_000, 1_000),
-            EnvBudget("SparseInvertedDoublePendulum-v5", 10_000, 1_000),
-            EnvBudget("Hopper-v5", 20_000, 2_000),
+            *_CPU_TABLE1_ENVS,
             # The paper's Cassie experiment (N = 3, H = 3 from the YAML) at a taste of its budget: a Cassie step is 60
             # MuJoCo steps, so it is the slowest env per step (docs/cassie.md).
             EnvBudget("CassieWalk-v0", 5_000, 1_000),
@@ -214,9 +219,7 @@ PRESETS: dict[str, Preset] = {
     "table1": Preset(
         name="table1",
         envs=(
-            EnvBudget("InvertedDoublePendulum-v5", 10_000, 1_000),
-            EnvBudget("SparseInvertedDoublePendulum-v5", 10_000, 1_000),
-            EnvBudget("Hopper-v5", 20_000, 2_000),
+            *_CPU_TABLE1_ENVS,
             EnvBudget("SparseReacher-v5", 20_000, 2_000),
             EnvBudget("Walker2d-v5", 30_000, 3_000),
             EnvBudget("HalfCheetah-v5", 30_000, 3_000),

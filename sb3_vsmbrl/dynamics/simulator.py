@@ -73,6 +73,7 @@ from sb3_vsmbrl.envs.decoders import (
     register_decoder,
     registered_env_ids,
 )
+from sb3_vsmbrl.envs.kwargs import same_value
 from sb3_vsmbrl.envs.sparse import SparseReward
 
 # The decoders are env knowledge (sb3_vsmbrl.envs.decoders); their names stay importable from here, where the docs
@@ -230,22 +231,6 @@ def _sparse_mode_of(env: VecEnv | None) -> str | None:
             "env: dynamics='simulator' needs every env wrapped in SparseReward with one mode, or none of them wrapped"
         )
     return str(modes.pop())
-
-
-def _same(a: Any, b: Any) -> bool:
-    """Equal values, numpy arrays and nested containers included (a tuple equals the list of its items)."""
-    if a is b:
-        return True
-    try:
-        if isinstance(a, dict) and isinstance(b, dict):
-            return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
-        if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
-            return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
-        if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
-            return bool(np.array_equal(a, b))
-        return bool(a == b)
-    except Exception:  # values that cannot be compared are different
-        return False
 
 
 def _named_args(cls: type, args: tuple[tuple[Any, ...], dict[str, Any]]) -> dict[str, Any]:
@@ -658,13 +643,13 @@ class SimulatorModel(OnboardModel):
             ours = _named_args(cls, _recorded_args(own) or ((), {}))
             neutral = NEUTRAL_KWARGS | self.decoder.neutral_kwargs
             for name in sorted(set(theirs) | set(ours)):
-                if name not in neutral and not _same(theirs.get(name), ours.get(name)):
+                if name not in neutral and not same_value(theirs.get(name), ours.get(name)):
                     raise ValueError(
                         f"{where}: the env was built with {name}={theirs.get(name)!r}, the model with "
                         f"{name}={ours.get(name)!r} (non-default env arguments are not supported)"
                     )
         for name, value in (("frame_skip", fact.frame_skip), ("dt", fact.dt), ("fullpath", fact.fullpath)):
-            if value is not None and not _same(value, getattr(own, name)):
+            if value is not None and not same_value(value, getattr(own, name)):
                 raise ValueError(f"{where}: the env has {name}={value!r}, the model {name}={getattr(own, name)!r}")
 
     def diagnostics(self) -> dict[str, float]:

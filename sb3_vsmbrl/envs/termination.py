@@ -12,9 +12,9 @@ import warnings
 from collections.abc import Callable
 from typing import Any
 
-import numpy as np
 import torch as th
 
+from sb3_vsmbrl.envs.kwargs import same_value
 from sb3_vsmbrl.envs.sparse import base_env_id
 
 TerminationFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
@@ -88,17 +88,25 @@ def register_termination_fn(env_id: str, fn: TerminationFn) -> None:
     TERMINATION_FNS[env_id] = fn
 
 
+def _termination_id(env_id: str | None) -> str | None:
+    """The id whose function :data:`TERMINATION_FNS` has for ``env_id``: itself, or a sparse id's base; None if none."""
+    if env_id is None:
+        return None
+    for key in (env_id, base_env_id(env_id)):
+        if key in TERMINATION_FNS:
+            return key
+    return None
+
+
 def get_termination_fn(env_id: str | None) -> TerminationFn:
     """The termination function for ``env_id``; a sparse id (a reward-only variant, see
     :data:`sb3_vsmbrl.envs.sparse.SPARSE_BASE_IDS`) has its base id's.
 
     Unknown ids get :func:`never_terminates`, with a warning: pass ``termination_fn=`` to VSMBRL instead.
     """
-    if env_id is not None:
-        if env_id in TERMINATION_FNS:
-            return TERMINATION_FNS[env_id]
-        if base_env_id(env_id) in TERMINATION_FNS:
-            return TERMINATION_FNS[base_env_id(env_id)]
+    key = _termination_id(env_id)
+    if key is not None:
+        return TERMINATION_FNS[key]
     warnings.warn(
         f"No termination function is known for env id {env_id!r}: imagined rollouts will never terminate. "
         "Pass termination_fn=fn(obs, actions, next_obs) -> bool tensor to VSMBRL if the env has terminal states."
@@ -110,10 +118,8 @@ def nondefault_kwargs(env_id: str | None, kwargs: dict[str, object]) -> dict[str
     """The constructor arguments in ``kwargs`` (an env's ``spec.kwargs``) that change what ``env_id``'s built-in
     termination function assumes (healthy ranges, whether unhealthy states end the episode, the observation
     layout, the model file) from their defaults. Empty for ids without a built-in function."""
-    if env_id is None:
-        return {}
-    base = env_id if env_id in TERMINATION_FNS else base_env_id(env_id)
-    if base not in TERMINATION_FNS or TERMINATION_FNS[base] is never_terminates:
+    base = _termination_id(env_id)
+    if base is None or TERMINATION_FNS[base] is never_terminates:
         return {}
     import inspect
 
@@ -132,14 +138,6 @@ def nondefault_kwargs(env_id: str | None, kwargs: dict[str, object]) -> dict[str
         if key not in relevant and not (key.startswith("healthy_") and key.endswith("_range")):
             continue
         default = registered.get(key, defaults.get(key, inspect.Parameter.empty))
-        if default is inspect.Parameter.empty or not _same(value, default):
+        if default is inspect.Parameter.empty or not same_value(value, default):
             out[key] = value
     return out
-
-
-def _same(a: object, b: object) -> bool:
-    """Equal as values: a list, a tuple and an array of the same numbers are the same range."""
-    try:
-        return bool(np.array_equal(np.asarray(a, dtype=object), np.asarray(b, dtype=object)))
-    except Exception:
-        return a == b
