@@ -3,7 +3,8 @@
 Letters used in shape comments:
     B  envs (rows of the real observation batch)
     N  candidates (trajectories) per env
-    M  B * N, the flat batch the networks and the on-board model see
+    R  model draws per candidate (1 unless a plan scores each candidate under several draws)
+    M  B * R * N, the flat batch the networks and the on-board model see
     H  horizon; a rollout has H + 1 (state, action) pairs s_0..s_H, a_0..a_H
     S  observation dim, A action dim, Z the on-board model's state dim
 
@@ -47,7 +48,7 @@ class Plan(NamedTuple):
     valid: th.Tensor  # (B, N) bool: finite through the whole (alive part of the) rollout
     fallback: th.Tensor  # (B,) bool: no valid candidate, the policy's own action was used
     policy_mean: th.Tensor  # (B, A) the policy's mean action at s_0, for diagnostics
-    rollout: Rollout
+    rollout: Rollout  # with R > 1 draws, (H+1, B, R * N, ...): draw r of candidate n at column r * N + n
 
 
 def _draw(generator: th.Generator | None, like: th.Tensor, *shape: int) -> th.Tensor:
@@ -79,6 +80,8 @@ def shoot(
     action_dim: int,
     common_noise: bool = True,
     batch_invariant: bool = False,
+    draws: int = 1,
+    consensus: bool = False,
 ) -> Plan:
     """Shoot ``n_candidates`` trajectories of ``horizon`` steps from each row of ``obs`` and pick the best.
 
@@ -102,55 +105,85 @@ def shoot(
     :param common_noise: share the noise of steps 1..H and the model's draws among an env's candidates
     :param batch_invariant: draw the noise for one env and share it among all B envs, so a row's plan does not
         depend on the other rows of the batch (deterministic predict)
+    :param draws: R, rollouts per candidate: every candidate keeps its a_0 and is rolled out under R independent
+        draws of everything after it (policy noise of a_1..a_H, the model's draws); its score is the mean over
+        draws, and it is valid only if valid under every draw. 1 is the paper's single rollout
+    :param consensus: with ``include_mean``, a candidate other than the policy's mean (candidate 0) is eligible only
+        if it scores higher than candidate 0 under every one of the R draws; the best eligible one is taken, else
+        the mean action (any valid candidate where the mean one is invalid). The planner then overrides its policy
+        only where every draw of the model's uncertainty agrees that it should
     """
     B, N, H, A = obs.shape[0], n_candidates, horizon, action_dim
-    Bn, Nc = 1 if batch_invariant else B, 1 if common_noise else N
-    R = model.noise_dim
-    eps0 = _draw(generator, obs, Bn, N, A)  # (B', N, A) a_0 noise, per candidate
-    eps = _draw(generator, obs, H, Bn, Nc, A)  # (H, B', N', A) noise of a_1..a_H
-    model_noise = _draw(generator, obs, H + 1, Bn, Nc, R) if R > 0 else None  # (H+1, B', N', R)
-    s0 = obs.repeat_interleave(N, dim=0)  # (M, S), rows b*N .. b*N + N-1 belong to env b
+    Bn, Nc, R = 1 if batch_invariant else B, 1 if common_noise else N, draws
+    if not (isinstance(R, int) and R >= 1):
+        raise ValueError(f"draws must be an int >= 1, got {draws!r}")
+    if consensus and not include_mean:
+        raise ValueError("consensus=True needs include_mean=True: it compares every candidate with the policy's mean one")
+    D = model.noise_dim
+    # With R == 1 the draws have the shapes (and so the numbers) of a single rollout.
+    eps0 = _draw(generator, obs, Bn, 1, N, A)  # (B', 1, N, A) a_0 noise, per candidate, shared by its draws
+    eps = _draw(generator, obs, H, Bn, R, Nc, A)  # (H, B', R, N', A) noise of a_1..a_H
+    model_noise = _draw(generator, obs, H + 1, Bn, R, Nc, D) if D > 0 else None  # (H+1, B', R, N', D)
+    E = B * R  # pseudo-envs: (env, draw) pairs, each with its N candidates in contiguous rows
+    s0 = obs.repeat_interleave(R * N, dim=0)  # (M, S), rows (b*R + r)*N + n: env b, draw r, candidate n
     state = model.reset(s0)  # (M, Z)
     s = s0.to(th.float32)  # (M, S)
-    mean_row = th.zeros(B, N, 1, dtype=th.bool, device=obs.device)
+    mean_row = th.zeros(E, N, 1, dtype=th.bool, device=obs.device)
     mean_row[:, 0] = include_mean
-    mean_row = mean_row.reshape(B * N, 1)  # (M, 1)
+    mean_row = mean_row.reshape(E * N, 1)  # (M, 1)
     steps: list[tuple[th.Tensor, ...]] = []
     policy_first = policy_mean = None
     for t in range(H + 1):
-        noise = (eps0 if t == 0 else eps[t - 1]).expand(B, N, A).reshape(B * N, A)  # (M, A)
+        noise = (eps0 if t == 0 else eps[t - 1]).expand(B, R, N, A).reshape(E * N, A)  # (M, A)
         sampled, mean = policy_fn(s, noise)  # (M, A) each
         if include_mean and common_noise and t > 0:
             a = mean  # the mean policy continues every candidate, so they differ by a_0 alone
         else:
             a = th.where(mean_row, mean, sampled) if include_mean else sampled  # (M, A)
         if policy_first is None:
-            policy_first = a.reshape(B, N, -1)[:, 0]  # (B, A) the policy's own action at s_0
-            policy_mean = mean.reshape(B, N, -1)[:, 0]  # (B, A)
+            policy_first = a.reshape(B, R * N, -1)[:, 0]  # (B, A) the policy's own action at s_0
+            policy_mean = mean.reshape(B, R * N, -1)[:, 0]  # (B, A)
         q = value_fn(s, a)  # (M,)
-        out = model.step(state, a, None if model_noise is None else _rows(model_noise[t], B, N))
+        step_noise = None
+        if model_noise is not None:
+            # (B', R, N', D) -> (G, D); R == 1 keeps B' == 1 as one group (one draw for the whole batch)
+            step_noise = (
+                _rows(model_noise[t, :, 0], B, N)
+                if R == 1
+                else _rows(model_noise[t].expand(B, R, Nc, D).reshape(E, Nc, D), E, N)
+            )
+        out = model.step(state, a, step_noise)
         steps.append((s, a, out.obs, out.reward, q, out.terminated))
         s, state = out.obs, out.state
 
     obs_t, act_t, next_t, rew_t, q_t, term_t = (
-        th.stack(x).reshape(horizon + 1, B, N, *x[0].shape[1:]) for x in zip(*steps, strict=True)
+        th.stack(x).reshape(horizon + 1, B, R * N, *x[0].shape[1:]) for x in zip(*steps, strict=True)
     )
     # alive_t[t] = 1 while none of steps 0..t-1 terminated
-    alive_t = th.cat([th.ones_like(rew_t[:1]), (~term_t[:-1]).to(rew_t.dtype).cumprod(dim=0)])  # (H+1, B, N)
+    alive_t = th.cat([th.ones_like(rew_t[:1]), (~term_t[:-1]).to(rew_t.dtype).cumprod(dim=0)])  # (H+1, B, R*N)
     # Checked once on the stacked rollout rather than inside the loop: fewer, larger ops.
     finite = th.isfinite(next_t).all(-1) & th.isfinite(act_t).all(-1) & th.isfinite(rew_t) & th.isfinite(q_t)
-    ok_t = (alive_t > 0) & finite  # (H+1, B, N)
+    ok_t = (alive_t > 0) & finite  # (H+1, B, R*N)
     # A candidate is invalid if any step of its live part is non-finite; dead steps do not matter.
-    valid = (ok_t | (alive_t == 0)).all(dim=0)  # (B, N)
-    rewards = th.where(ok_t, rew_t, 0.0)  # (H+1, B, N)
-    q_values = th.where(ok_t, q_t, 0.0)  # (H+1, B, N)
+    valid_draws = (ok_t | (alive_t == 0)).all(dim=0).reshape(B, R, N)  # (B, R, N)
+    rewards = th.where(ok_t, rew_t, 0.0)  # (H+1, B, R*N)
+    q_values = th.where(ok_t, q_t, 0.0)  # (H+1, B, R*N)
     # Scorers take (..., H+1): move time last.
-    scores = scorer(rewards.permute(1, 2, 0), q_values.permute(1, 2, 0), alive_t.permute(1, 2, 0), gamma)  # (B, N)
-    valid = valid & th.isfinite(scores)
-    scores = th.where(valid, scores, -th.inf)
-    best = scores.argmax(dim=1)  # (B,)
+    draw_scores = scorer(rewards.permute(1, 2, 0), q_values.permute(1, 2, 0), alive_t.permute(1, 2, 0), gamma)
+    draw_scores = draw_scores.reshape(B, R, N)  # (B, R, N)
+    valid_draws = valid_draws & th.isfinite(draw_scores)
+    valid = valid_draws.all(dim=1)  # (B, N)
+    scores = th.where(valid, draw_scores.mean(dim=1), -th.inf)  # (B, N)
+    if consensus:
+        wins = (draw_scores > draw_scores[:, :, :1]).all(dim=1)  # (B, N): beats the mean candidate under every draw
+        wins[:, 0] = True
+        # Where the mean candidate itself is invalid, there is nothing to beat: every valid candidate is eligible.
+        eligible = valid & (wins | ~valid[:, :1])  # (B, N)
+        best = th.where(eligible, scores, -th.inf).argmax(dim=1)  # (B,)
+    else:
+        best = scores.argmax(dim=1)  # (B,)
     fallback = ~valid.any(dim=1)  # (B,)
-    chosen = act_t[0].gather(1, best.view(B, 1, 1).expand(B, 1, act_t.shape[-1])).squeeze(1)  # (B, A)
+    chosen = act_t[0, :, :N].gather(1, best.view(B, 1, 1).expand(B, 1, A)).squeeze(1)  # (B, A)
     assert policy_first is not None and policy_mean is not None
     actions = th.where(fallback.unsqueeze(1), policy_first, chosen)
     rollout = Rollout(obs_t, act_t, next_t, rewards, q_values, term_t, alive_t, ok_t)

@@ -433,7 +433,7 @@ def test_a_stop_signal_ends_the_workers_and_leaves_runs_finished_or_redoable(tmp
             assert not (out / spec.relpath / "done.json").exists()  # redoable: no marker of any settings
     # A restart runs exactly the unfinished runs.
     ran = []
-    monkeypatch.setattr(learn, "run_job", lambda spec, run_dir, threads: ran.append(spec) or {})
+    monkeypatch.setattr(learn, "run_job", lambda spec, run_dir, threads, checkpoints: ran.append(spec) or {})
     monkeypatch.setattr(learn, "_finish", lambda *args: None)
     run_sweep(specs, out, workers=1, report=lambda _: None)
     assert ran == [s for s in specs if s not in finished]
@@ -495,7 +495,7 @@ def test_a_corrupt_run_is_unfinished_listed_as_todo_skipped_and_redone(tmp_path,
     assert f"- {spec.env_id} sac seed 0 (" in (out / "table.md").read_text()
     # A sweep redoes it, and it alone.
     ran = []
-    monkeypatch.setattr(learn, "run_job", lambda s, run_dir, threads: ran.append(s) or {})
+    monkeypatch.setattr(learn, "run_job", lambda s, run_dir, threads, checkpoints: ran.append(s) or {})
     monkeypatch.setattr(learn, "_finish", lambda *args: None)
     run_sweep([spec, other], out, report=lambda _: None)
     assert ran == [spec]

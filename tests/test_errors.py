@@ -91,6 +91,8 @@ def test_dynamics_kwargs_of_the_wrong_model_are_named():
         (dict(imagined_buffer_size=100, batch_size=256), "imagined_batch_size"),
         (dict(imagined_warmup=-1), "imagined_warmup"),
         (dict(common_noise="yes"), "common_noise"),
+        (dict(consensus_draws=-1), "consensus_draws"),
+        (dict(consensus_draws=2.0), "consensus_draws"),
         (dict(dynamics_kwargs=dict(hidden_size=0)), "hidden_size"),
         (dict(dynamics_kwargs=dict(learning_rate=-1e-3)), "learning_rate"),
         (dict(dynamics_kwargs=dict(max_train_samples=0)), "max_train_samples"),
@@ -114,6 +116,7 @@ def test_a_scoring_whose_output_depends_on_the_horizon_is_refused():
         (dict(horizon=-1), "horizon"),
         (dict(gamma=1.5), "gamma"),
         (dict(imagined_batch_size=10**7), "imagined_batch_size"),
+        (dict(consensus_draws=-2), "consensus_draws"),
     ],
 )
 def test_load_checks_what_the_constructor_checks(tiny, tmp_path, overrides, name):

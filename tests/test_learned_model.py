@@ -93,3 +93,26 @@ def test_training_diagnostics_report_what_explains_a_run(tiny):
     model.predict(np.zeros((2, 3), dtype=np.float32), deterministic=True)
     d = model.training_diagnostics()
     assert d["deterministic_plans"] == 2 and 0 <= d["mean_overridden"] <= 2
+
+
+def test_consensus_draws_change_deterministic_plans_only_and_load_switches_them_on(tiny, tmp_path):
+    model = VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, **tiny).learn(200)
+    model.save(tmp_path / "m")
+    consensus = VSMBRL.load(tmp_path / "m", consensus_draws=4)
+    assert consensus.consensus_draws == 4
+    obs = th.tensor([[0.1, 0.9, -0.4], [1.0, 0.0, 2.0]])
+    # Training plans draw from the training generator: the same numbers either way.
+    consensus._train_generator.set_state(model._train_generator.get_state())
+    a, b = model.plan(obs), consensus.plan(obs)
+    assert th.equal(a.actions, b.actions) and th.equal(a.scores, b.scores)
+    # Deterministic plans roll each of the N candidates out under 4 draws and keep the policy's mean action unless
+    # a candidate beats it under all of them.
+    plan = consensus.plan(obs, deterministic=True)
+    assert plan.rollout.obs.shape[2] == 4 * tiny["n_trajectories"]
+    r = plan.rollout
+    from sb3_vsmbrl.scoring import value_sum
+
+    per_draw = value_sum(r.rewards.permute(1, 2, 0), r.q_values.permute(1, 2, 0), r.alive.permute(1, 2, 0), model.gamma)
+    per_draw = per_draw.reshape(2, 4, tiny["n_trajectories"])  # (B, R, N)
+    for row, best in enumerate(plan.best.tolist()):
+        assert best == 0 or (per_draw[row, :, best] > per_draw[row, :, 0]).all()

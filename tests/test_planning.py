@@ -179,3 +179,52 @@ def test_batch_invariant_plans_do_not_depend_on_the_other_rows():
     alone = shoot(s0[1:2], *args, th.Generator().manual_seed(3), action_dim=1, batch_invariant=True)
     batch = shoot(s0, *args, th.Generator().manual_seed(3), action_dim=1, batch_invariant=True)
     assert th.equal(alone.scores[0], batch.scores[1]) and th.equal(alone.actions[0], batch.actions[1])
+
+
+class RewardNoiseModel(LinearModel):
+    """r = a * z with z the step's model draw: a candidate's score under a draw is its action times that draw."""
+
+    noise_dim = 1
+
+    def step(self, state, actions, noise=None):
+        z = noise.repeat_interleave(state.shape[0] // noise.shape[0], dim=0)[:, 0]  # (M,)
+        return ModelStep(state + actions, state + actions, actions[:, 0] * z, th.zeros(state.shape[0], dtype=th.bool))
+
+
+def zero_mean_policy(obs, noise):
+    """Candidate n samples CANDIDATES[n]; the mean action is 0, which earns 0 under every draw."""
+    sampled, _ = fixed_policy(obs, noise)
+    return sampled, th.zeros_like(sampled)
+
+
+@pytest.mark.parametrize("consensus", [False, True])
+def test_draws_score_by_the_mean_and_consensus_needs_every_draw(consensus):
+    B, N, R = 64, len(CANDIDATES), 4
+    plan = shoot(
+        th.zeros(B, 1), RewardNoiseModel(), zero_mean_policy, critic, reward_sum, N, 0, 0.9,
+        th.Generator().manual_seed(0), include_mean=True, action_dim=1, draws=R, consensus=consensus,
+    )  # fmt: skip
+    assert plan.rollout.rewards.shape == (1, B, R * N)
+    actions = th.cat([th.zeros(1), CANDIDATES[1:]])  # candidate 0 plays the mean action
+    z = plan.rollout.rewards[0].reshape(B, R, N)[:, :, -1]  # (B, R) the draws, read off the candidate playing 1.0
+    per_draw = actions.view(1, 1, N) * z.unsqueeze(2)  # (B, R, N) closed form
+    assert th.allclose(plan.rollout.rewards[0].reshape(B, R, N), per_draw)
+    assert th.allclose(plan.scores, per_draw.mean(dim=1))
+    if consensus:
+        wins = (per_draw > 0).all(dim=1)  # beats candidate 0's 0 under every draw
+        wins[:, 0] = True
+        expected = th.where(wins, per_draw.mean(dim=1), -th.inf).argmax(dim=1)
+        # Both outcomes occur: envs whose draws agree in sign get a non-mean candidate, the others the mean action.
+        assert (expected == 0).any() and (expected != 0).any()
+    else:
+        expected = per_draw.mean(dim=1).argmax(dim=1)
+    assert th.equal(plan.best, expected)
+    assert th.equal(plan.actions[:, 0], actions[expected])
+
+
+def test_draws_and_consensus_are_checked():
+    args = (th.zeros(1, 1), NoisyModel(), noise_policy, critic, value_sum, 4, 1, 0.9)
+    with pytest.raises(ValueError, match="draws"):
+        shoot(*args, action_dim=1, draws=0)
+    with pytest.raises(ValueError, match="include_mean"):
+        shoot(*args, action_dim=1, draws=2, consensus=True)

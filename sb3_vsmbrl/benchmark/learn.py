@@ -66,6 +66,7 @@ from sb3_vsmbrl.benchmark.specs import (
     split_variant,
 )
 from sb3_vsmbrl.benchmark.storage import (
+    CHECKPOINTS,
     DIAGNOSTIC_FIELDS,
     EVAL_FIELDS,
     BadRun,
@@ -77,6 +78,7 @@ from sb3_vsmbrl.benchmark.storage import (
 )
 
 __all__ = [
+    "CHECKPOINTS",
     "DIAGNOSTIC_FIELDS",
     "DYNAMICS",
     "EVAL_FIELDS",
@@ -111,7 +113,7 @@ __all__ = [
 
 
 # ---------------------------------------------------------------------------------------------------- one run
-def run_job(spec: RunSpec, run_dir: str | None = None, threads: int = 1) -> dict[str, Any]:
+def run_job(spec: RunSpec, run_dir: str | None = None, threads: int = 1, checkpoints: bool = False) -> dict[str, Any]:
     """Train and evaluate one run; the unit of work of the pool and of Ray.
 
     Evaluation rows go to ``run_dir/eval.csv`` as they come when that folder can be written (live progress on a
@@ -121,6 +123,8 @@ def run_job(spec: RunSpec, run_dir: str | None = None, threads: int = 1) -> dict
     :param spec: the run
     :param run_dir: where to write progress; None writes nothing
     :param threads: torch intra-op threads (1 per job: jobs, not threads, fill the cores)
+    :param checkpoints: also save the model at each evaluation point, ``run_dir/checkpoints/STEPS.zip`` (SB3's
+        ``save``: no replay buffer), for evaluating it again later under other settings (``reevaluate``)
     :return: ``{"rows": [...], "done": {...}, "diagnostics": [...], "evaluations": {...}}``: the ``eval.csv`` rows,
         the ``diagnostics.csv`` rows (:data:`DIAGNOSTIC_FIELDS`; empty for SAC), and every episode's return and
         length (``evaluations.npz``: ``timesteps`` (T,), ``results``, ``ep_lengths`` and ``policy_results`` (T, episodes))
@@ -181,6 +185,11 @@ def run_job(spec: RunSpec, run_dir: str | None = None, threads: int = 1) -> dict
         evaluations["policy_results"].append(policy_returns)
         if spec.algo == "vsmbrl":
             diagnostics.append(_diagnostics_row(row["timesteps"], before, after))
+        if out is not None and checkpoints:
+            try:
+                model.save(out / CHECKPOINTS / f"{row['timesteps']}.zip")
+            except OSError:
+                pass
         if out is not None:
             try:
                 write_run(out, rows, diagnostics=diagnostics, evaluations=evaluations)
@@ -303,6 +312,7 @@ def run_sweep(
     threads: int = 1,
     ray_address: str | None = None,
     report: Report = print,
+    checkpoints: bool = False,
 ) -> dict[str, list[RunSpec]]:
     """Run every spec that has no finished run under ``out_dir`` yet.
 
@@ -313,6 +323,7 @@ def run_sweep(
     :param ray_address: run on Ray instead: an address for ``ray.init`` ("auto", "ray://host:10001"), or "local"
         to start a local instance with ``workers`` CPUs
     :param report: where progress lines go
+    :param checkpoints: save each run's model at its evaluation points (see :func:`run_job`)
     :return: ``{"skipped": [...], "finished": [...], "failed": [...]}``
     :raises Interrupted: on SIGTERM or SIGINT, once the queued jobs are cancelled and the running ones ended; every
         run is then finished (``done.json``, full ``eval.csv``) or has no ``done.json`` and is redone by a restart
@@ -340,17 +351,17 @@ def run_sweep(
 
     with _stop_on_signals():
         if ray_address is not None:
-            _run_ray(todo, out, workers, threads, ray_address, collect)
+            _run_ray(todo, out, workers, threads, ray_address, collect, checkpoints)
         elif workers <= 1:
             for spec in todo:
                 try:
-                    result = run_job(spec, str(out / spec.relpath), threads)
+                    result = run_job(spec, str(out / spec.relpath), threads, checkpoints)
                 except Exception:
                     collect(spec, None, traceback.format_exc())
                 else:
                     collect(spec, result, None)
         else:
-            _run_pool(todo, out, workers, threads, collect)
+            _run_pool(todo, out, workers, threads, collect, checkpoints)
     return status
 
 
@@ -360,12 +371,13 @@ def _run_pool(
     workers: int,
     threads: int,
     collect: Callable[[RunSpec, dict[str, Any] | None, str | None], None],
+    checkpoints: bool = False,
 ) -> None:
     """The jobs in a local process pool; on any way out but the normal one (a stop signal), the workers are ended."""
     # spawn, not fork: a forked copy of a process that already ran torch can deadlock in its thread pools.
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"))
     try:
-        futures: dict[Future, RunSpec] = {pool.submit(run_job, s, str(out / s.relpath), threads): s for s in todo}
+        futures: dict[Future, RunSpec] = {pool.submit(run_job, s, str(out / s.relpath), threads, checkpoints): s for s in todo}
         while futures:
             finished, _ = wait(futures, return_when=FIRST_COMPLETED)
             for future in finished:
@@ -388,6 +400,7 @@ def _run_ray(
     threads: int,
     address: str,
     collect: Callable[[RunSpec, dict[str, Any] | None, str | None], None],
+    checkpoints: bool = False,
 ) -> None:
     """The same jobs as Ray tasks, one CPU per torch thread; results come back to this process, which writes them."""
     try:
@@ -406,7 +419,7 @@ def _run_ray(
     pending: dict[Any, RunSpec] = {}
     try:
         remote = ray.remote(num_cpus=threads, max_retries=0)(run_job)
-        pending = {remote.remote(s, str(out / s.relpath), threads): s for s in todo}
+        pending = {remote.remote(s, str(out / s.relpath), threads, checkpoints): s for s in todo}
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1, timeout=0.5)
             if stops:
@@ -473,6 +486,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--aggregate-only", action="store_true", help="only aggregate the finished runs under --out")
     parser.add_argument("--no-aggregate", action="store_true", help="run, but do not aggregate")
     parser.add_argument("--list", action="store_true", help="print the runs (finished or not) and exit")
+    parser.add_argument(
+        "--checkpoints",
+        action="store_true",
+        help="save each run's model at every evaluation point (RUN/checkpoints/STEPS.zip, no replay buffer), for "
+        "python -m sb3_vsmbrl.benchmark reevaluate",
+    )
     parser.add_argument(
         "--recorded",
         action="store_true",
@@ -575,7 +594,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         start = time.perf_counter()
         try:
-            status = run_sweep(specs, out, args.workers, args.threads, args.ray_address)
+            status = run_sweep(specs, out, args.workers, args.threads, args.ray_address, checkpoints=args.checkpoints)
         except Interrupted as stop:
             print(
                 f"sweep: {stop} after {time.perf_counter() - start:.0f} s; the runs not finished have no done.json and "

@@ -21,6 +21,7 @@ from typing import Any
 from sb3_vsmbrl.benchmark.specs import METHODS, RunSpec, parse_method, split_variant
 
 __all__ = [
+    "CHECKPOINTS",
     "DIAGNOSTIC_FIELDS",
     "EVAL_FIELDS",
     "BadRun",
@@ -31,6 +32,8 @@ __all__ = [
     "write_run",
 ]
 
+#: The folder of a run's saved models (``learn --checkpoints``), one ``STEPS.zip`` per evaluation point.
+CHECKPOINTS = "checkpoints"
 #: Columns of ``eval.csv``.
 #: ``policy_return_mean`` is the SAC actor of a VSMBRL run evaluated alone, without the planner (the same number as
 #: ``return_mean`` for SAC): it tells what the planner adds at decision time from what it did to learning.

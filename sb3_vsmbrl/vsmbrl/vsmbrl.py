@@ -95,6 +95,7 @@ SETTINGS = (
     "use_sde",
     "termination_fn",
     "common_noise",
+    "consensus_draws",
 )
 
 
@@ -111,6 +112,7 @@ def check_settings(**settings: Any) -> None:
         ("model_train_freq", 1),
         ("imagined_buffer_size", 1),
         ("imagined_warmup", 0),
+        ("consensus_draws", 0),
     ):
         value = settings[name]
         if not is_int(value) or value < low:
@@ -175,6 +177,11 @@ class VSMBRL(SAC):
     :param common_noise: common random numbers: the N candidates of an env share the policy noise of a_1..a_H and
         the model's draws, so they differ by their first action (see :func:`sb3_vsmbrl.planning.shoot`); False
         draws independent noise for every candidate and step
+    :param consensus_draws: 0 (the paper) takes the best-scoring candidate in deterministic plans too; R >= 1 rolls
+        every candidate of a deterministic plan out under R draws of the model (and of the policy after a_0),
+        scores it by their mean, and overrides the policy's mean action only with a candidate that beats it under
+        every draw (see ``consensus`` in :func:`sb3_vsmbrl.planning.shoot`); training plans are unchanged. Opt-in,
+        measured in docs/benchmarks.md; ``VSMBRL.load(path, consensus_draws=R)`` switches it on a trained model
     :param termination_fn: ``(obs, actions, next_obs) -> bool tensor`` for learned-model rollouts; None looks the
         env id up in :mod:`sb3_vsmbrl.envs.termination`
     :param env_id: registered id of the env, used to pick the termination function and the simulator; inferred
@@ -222,6 +229,7 @@ class VSMBRL(SAC):
         imagined_batch_size: int | None = None,
         imagined_warmup: int = 2_000,
         common_noise: bool = True,
+        consensus_draws: int = 0,
         termination_fn: TerminationFn | None = None,
         env_id: str | None = None,
         dynamics_kwargs: dict[str, Any] | None = None,
@@ -286,6 +294,7 @@ class VSMBRL(SAC):
         self.imagined_batch_size = imagined_batch_size
         self.imagined_warmup = imagined_warmup
         self.common_noise = common_noise
+        self.consensus_draws = consensus_draws
         self.termination_fn = termination_fn
         self.env_id = env_id
         self.dynamics_kwargs = dynamics_kwargs or {}
@@ -413,6 +422,8 @@ class VSMBRL(SAC):
             common_noise=self.common_noise,
             # A deterministic action is a function of its own observation, not of the rest of the batch.
             batch_invariant=deterministic,
+            draws=self.consensus_draws if deterministic and self.consensus_draws > 0 else 1,
+            consensus=deterministic and self.consensus_draws > 0,
         )
 
     def _sync_normalization(self) -> None:

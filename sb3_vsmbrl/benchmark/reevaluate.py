@@ -1,0 +1,144 @@
+"""``python -m sb3_vsmbrl.benchmark reevaluate RUN_DIR ... --variant NAME=JSON``: evaluate the models a ``learn
+--checkpoints`` run saved again, under other planner settings, on the same episodes.
+
+A setting that only changes how a trained VSMBRL acts (``consensus_draws``, ``n_trajectories``, ``horizon``,
+``scoring``, ``q_reduction``) can be compared on identical training this way: every checkpoint is loaded once per
+variant (``VSMBRL.load(zip, **overrides)``), and every variant, the saved settings ("planner") and the actor alone
+("actor") play the same episodes (the same evaluation env seed for all of them at a checkpoint). One
+``reevaluate.csv`` per run folder: a row per (checkpoint, variant).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from sb3_vsmbrl.benchmark.specs import parse_variant
+from sb3_vsmbrl.benchmark.storage import CHECKPOINTS
+
+__all__ = ["FIELDS", "checkpoints", "main", "reevaluate_run"]
+
+#: Columns of ``reevaluate.csv``; ``override_share`` is the share of the variant's deterministic plans that did not
+#: take the policy's mean action (empty for the actor alone).
+FIELDS = ("timesteps", "variant", "return_mean", "return_std", "length_mean", "episodes", "override_share")
+#: Evaluation envs are seeded with the run's seed plus this plus the checkpoint's step: other start states than the
+#: run's own evaluations (seed + 10_000 and + 20_000, drawn on from one stream), the same for every variant.
+SEED_OFFSET = 30_000
+
+
+def checkpoints(run_dir: Path) -> list[tuple[int, Path]]:
+    """The run's saved models, ``(steps, path)`` in step order."""
+    found = [(int(path.stem), path) for path in (run_dir / CHECKPOINTS).glob("*.zip") if path.stem.isdigit()]
+    return sorted(found)
+
+
+def reevaluate_run(
+    run_dir: Path,
+    variants: Mapping[str, dict[str, Any]],
+    n_episodes: int | None = None,
+    last: int | None = None,
+) -> list[dict[str, Any]]:
+    """Evaluate every checkpoint of one VSMBRL run as saved ("planner"), by its actor alone ("actor") and under
+    each variant's overrides, on the same episodes.
+
+    :param run_dir: a run folder with ``done.json`` (or ``eval.csv``'s spec in it) and ``checkpoints/``
+    :param variants: name -> keyword overrides for ``VSMBRL.load``
+    :param n_episodes: episodes per (checkpoint, variant); None takes the run's own ``n_eval_episodes``
+    :param last: only the last this many checkpoints
+    :return: the ``reevaluate.csv`` rows (:data:`FIELDS`), also written there
+    :raises ValueError: for a folder without a finished VSMBRL run or without checkpoints
+    """
+    import gymnasium as gym
+    import numpy as np
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from sb3_vsmbrl import VSMBRL
+    from sb3_vsmbrl.envs import dense_eval_kwargs
+
+    done_path = run_dir / "done.json"
+    if not done_path.exists():
+        raise ValueError(f"run_dir: {run_dir} has no done.json (not a finished run)")
+    spec = json.loads(done_path.read_text())["spec"]
+    if not spec["method"].startswith(("value_sum", "reward_sum", "reward_value")):
+        raise ValueError(f"run_dir: {run_dir} is a {spec['method']} run; only VSMBRL runs have a planner to vary")
+    saved = checkpoints(run_dir)
+    if not saved:
+        raise ValueError(f"run_dir: {run_dir} has no {CHECKPOINTS}/*.zip (run learn with --checkpoints)")
+    if last is not None:
+        saved = saved[-last:]
+    episodes = n_episodes or int(spec["n_eval_episodes"])
+    env_id, seed = spec["env_id"], int(spec["seed"])
+    rows: list[dict[str, Any]] = []
+    for steps, path in saved:
+        for name, overrides in {"planner": {}, "actor": {}, **variants}.items():
+            env = DummyVecEnv([lambda: Monitor(gym.make(env_id, **dense_eval_kwargs(env_id)))])
+            env.seed(seed + SEED_OFFSET + steps)
+            model = VSMBRL.load(path, device="cpu", **overrides)
+            before = dict(model.plan_stats)  # the training run's counters: only this evaluation's plans count
+            agent: Any = model.policy if name == "actor" else model
+            returns, lengths = evaluate_policy(
+                agent, env, n_eval_episodes=episodes, deterministic=True, return_episode_rewards=True
+            )
+            env.close()
+            made = model.plan_stats["deterministic_plans"] - before["deterministic_plans"]
+            overridden = model.plan_stats["mean_overridden"] - before["mean_overridden"]
+            rows.append(
+                {
+                    "timesteps": steps,
+                    "variant": name,
+                    "return_mean": float(np.mean(returns)),
+                    "return_std": float(np.std(returns)),
+                    "length_mean": float(np.mean(lengths)),
+                    "episodes": episodes,
+                    "override_share": overridden / made if name != "actor" and made > 0 else None,
+                }
+            )
+    with open(run_dir / "reevaluate.csv", "w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=FIELDS)
+        writer.writeheader()
+        writer.writerows(rows)
+    return rows
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m sb3_vsmbrl.benchmark reevaluate",
+        description="Evaluate the checkpoints of finished VSMBRL runs (learn --checkpoints) again under other planner "
+        "settings, with the saved settings and the actor alone on the same episodes; writes RUN/reevaluate.csv.",
+    )
+    parser.add_argument("runs", nargs="+", help="run folders (RUN/done.json, RUN/checkpoints/)")
+    parser.add_argument(
+        "--variant",
+        action="append",
+        default=[],
+        metavar="NAME=JSON",
+        help="load overrides, e.g. consensus4='{\"consensus_draws\": 4}' (repeatable)",
+    )
+    parser.add_argument("--episodes", type=int, help="episodes per checkpoint and variant (default: the run's own)")
+    parser.add_argument("--last", type=int, help="only the last this many checkpoints of each run")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
+    variants: dict[str, dict[str, Any]] = {}
+    try:
+        for text in args.variant:
+            name, overrides = parse_variant(text)
+            if name in variants or name in ("planner", "actor"):
+                raise ValueError(f"--variant {name!r} is given twice or is a reserved name (planner, actor)")
+            variants[name] = overrides
+        for run in args.runs:
+            rows = reevaluate_run(Path(run), variants, args.episodes, args.last)
+            for row in rows:
+                print(f"{run}  {row['timesteps']:>7}  {row['variant']:14s} {row['return_mean']:10.1f}")
+    except ValueError as error:
+        raise SystemExit(f"reevaluate: {error}") from error
+    return 0
