@@ -787,3 +787,33 @@ def test_the_table1_preset_runs_every_env_of_the_papers_table():
     parser = learn.build_parser()
     assert learn.select_methods(parser.parse_args(["--preset", "table1"])) == list(preset.methods)
     assert learn.select_methods(parser.parse_args(["--preset", "table1", "--methods", "sac"])) == ["sac"]
+
+
+def test_checkpoints_then_reevaluate_on_the_same_episodes(tmp_path, capsys):
+    from sb3_vsmbrl.benchmark import reevaluate
+
+    spec = next(s for s in plan_runs(SMOKE) if s.method == "value_sum-ensemble")
+    sac = next(s for s in plan_runs(SMOKE) if s.method == "sac" and s.env_id == spec.env_id)
+    for s in (spec, sac):
+        result = learn.run_job(s, str(tmp_path / s.relpath), checkpoints=s is spec)
+        storage.write_run(tmp_path / s.relpath, result["rows"], result["done"])
+    run = tmp_path / spec.relpath
+    steps = [int(r["timesteps"]) for r in _rows(run / "eval.csv")]
+    assert [step for step, _ in reevaluate.checkpoints(run)] == steps
+    # A variant with no overrides is the saved planner: on the same episodes it must score the same.
+    args = [str(run), "--variant", "same={}", "--variant", 'c3={"consensus_draws": 3}', "--last", "2"]
+    assert bench_main.main(["reevaluate", *args]) == 0
+    rows = _rows(run / "reevaluate.csv")
+    assert tuple(rows[0]) == reevaluate.FIELDS
+    assert [(int(r["timesteps"]), r["variant"]) for r in rows] == [
+        (step, name) for step in steps[-2:] for name in ("planner", "actor", "same", "c3")
+    ]
+    by = {(int(r["timesteps"]), r["variant"]): r for r in rows}
+    for step in steps[-2:]:
+        assert by[step, "same"]["return_mean"] == by[step, "planner"]["return_mean"]
+        assert by[step, "actor"]["override_share"] == "" and 0 <= float(by[step, "c3"]["override_share"]) <= 1
+    with pytest.raises(ValueError, match="sac run"):
+        reevaluate.reevaluate_run(tmp_path / sac.relpath, {})
+    shutil.rmtree(run / storage.CHECKPOINTS)
+    with pytest.raises(ValueError, match="--checkpoints"):
+        reevaluate.reevaluate_run(run, {})

@@ -187,6 +187,7 @@ def run_job(spec: RunSpec, run_dir: str | None = None, threads: int = 1, checkpo
             diagnostics.append(_diagnostics_row(row["timesteps"], before, after))
         if out is not None and checkpoints:
             try:
+                (out / CHECKPOINTS).mkdir(parents=True, exist_ok=True)
                 model.save(out / CHECKPOINTS / f"{row['timesteps']}.zip")
             except OSError:
                 pass
