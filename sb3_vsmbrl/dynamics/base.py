@@ -63,6 +63,15 @@ class OnboardModel(abc.ABC):
         """Refuse a training env (a VecEnv, or a gym env) the model cannot plan for; the agent calls it on
         ``set_env``. A learned model plans for any env."""
 
+    #: Attributes holding the model's learned state (``nn.Module`` or optimizer objects), saved in the agent's zip
+    #: by their ``state_dict``; an exact model has none.
+    saved_state: tuple[str, ...] = ()
+
+    def set_obs_normalization(self, stats: tuple[th.Tensor, th.Tensor] | None) -> None:  # noqa: B027
+        """The training env's VecNormalize observation ``(mean, std)``, each (S,), or None for raw observations;
+        the agent calls it before every plan. A model that reads observations in the env's own units (a learned
+        one's termination functions) un-normalises with it; one that refuses VecNormalize ignores it."""
+
     def plan_next_from_env(self, env: Any, obs: Any) -> None:  # noqa: B027
         """Offer the training VecEnv's own state for the next :meth:`reset`, whose observations will be ``obs``
         (B, S), each repeated once per candidate; the agent calls it before every planning call of ``learn``. A model

@@ -260,6 +260,11 @@ class EnsembleDynamics(OnboardModel):
         #: the termination functions read raw observations (obs * std + mean). None: observations are raw.
         self.obs_normalization: tuple[th.Tensor, th.Tensor] | None = None
 
+    saved_state = ("ensemble", "optimizer")
+
+    def set_obs_normalization(self, stats: tuple[th.Tensor, th.Tensor] | None) -> None:
+        self.obs_normalization = stats
+
     def reset(self, obs: th.Tensor) -> th.Tensor:
         return obs.to(self.ensemble.in_mean.dtype)
 

@@ -427,18 +427,18 @@ class VSMBRL(SAC):
         )
 
     def _sync_normalization(self) -> None:
-        """Hand the learned model the VecNormalize statistics, so its termination functions read raw observations."""
+        """Hand the on-board model the VecNormalize statistics, so a learned model's termination functions read raw
+        observations."""
         model, vec_normalize = self.dynamics_model, self._vec_normalize_env
-        if not hasattr(model, "obs_normalization"):
-            return
+        assert model is not None
         if vec_normalize is None or not vec_normalize.norm_obs:
-            model.obs_normalization = None  # type: ignore[union-attr]
+            model.set_obs_normalization(None)
             return
         rms = vec_normalize.obs_rms
         assert not isinstance(rms, dict)  # flat Box observations only, checked at construction
         mean = th.as_tensor(rms.mean, dtype=th.float32, device=self.device)
         std = th.as_tensor(np.sqrt(rms.var + vec_normalize.epsilon), dtype=th.float32, device=self.device)
-        model.obs_normalization = (mean, std)  # type: ignore[union-attr]
+        model.set_obs_normalization((mean, std))
 
     def _announce(self, ready: bool) -> None:
         if self._announced_ready is ready:
@@ -681,8 +681,8 @@ class VSMBRL(SAC):
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts, tensors = super()._get_torch_save_params()
-        if self.dynamics_model is not None and hasattr(self.dynamics_model, "ensemble"):
-            state_dicts = [*state_dicts, "dynamics_model.ensemble", "dynamics_model.optimizer"]
+        if self.dynamics_model is not None:
+            state_dicts = [*state_dicts, *(f"dynamics_model.{name}" for name in self.dynamics_model.saved_state)]
         return state_dicts, tensors
 
 

@@ -1,0 +1,62 @@
+"""Print the re-evaluation table of docs/benchmarks.md from sweep folders whose runs have a reevaluate.csv.
+
+    python docs/benchmarks/summarise_reevaluate.py FOLDER[,FOLDER...] [LAST]
+
+For every (env, method) and every variant of ``python -m sb3_vsmbrl.benchmark reevaluate`` ("planner" as saved,
+"actor" alone, and the others): the mean return over the last LAST (default 3) re-evaluated checkpoints per seed,
+mean ± sample std over seeds; in how many seeds that mean is at least the actor's; and the share of deterministic
+plans that overrode the policy's mean action. All variants of a checkpoint played the same episodes.
+"""
+
+import csv
+import glob
+import os
+import sys
+from collections import defaultdict
+
+import numpy as np
+
+
+def main(folders: str, last: int = 3) -> None:
+    # (env, method) -> variant -> seed -> (last-mean return, mean override share or None)
+    cells: dict = defaultdict(lambda: defaultdict(dict))
+    steps_seen: dict = defaultdict(set)
+    for root in folders.split(","):
+        for path in sorted(glob.glob(os.path.join(root, "runs", "*", "*", "seed*", "reevaluate.csv"))):
+            env, method, seed = path.split(os.sep)[-4:-1]
+            rows = list(csv.DictReader(open(path)))
+            steps = sorted({int(r["timesteps"]) for r in rows})[-last:]
+            steps_seen[(env, method)].update(steps)
+            for variant in dict.fromkeys(r["variant"] for r in rows):
+                mine = [r for r in rows if r["variant"] == variant and int(r["timesteps"]) in steps]
+                shares = [float(r["override_share"]) for r in mine if r["override_share"]]
+                cells[(env, method)][variant][seed[4:]] = (
+                    float(np.mean([float(r["return_mean"]) for r in mine])),
+                    float(np.mean(shares)) if shares else None,
+                )
+
+    def ms(values: list[float]) -> str:
+        return f"{np.mean(values):.1f} ± {np.std(values, ddof=1):.1f}" if len(values) > 1 else f"{values[0]:.1f}"
+
+    print(f"| env | method | checkpoints | variant | seeds | last {last} | >= actor | overrides |")
+    print("|---|---|---|---|---|---|---|---|")
+    for key, variants in sorted(cells.items()):
+        actor = variants.get("actor", {})
+        for variant, seeds in variants.items():
+            names = sorted(seeds)
+            returns = [seeds[s][0] for s in names]
+            shares = [seeds[s][1] for s in names if seeds[s][1] is not None]
+            wins = (
+                "-"
+                if variant == "actor"
+                else f"{sum(seeds[s][0] >= actor[s][0] for s in names if s in actor)} of {len(names)}"
+            )
+            steps = ",".join(str(s) for s in sorted(steps_seen[key]))
+            print(
+                f"| {key[0]} | {key[1]} | {steps} | {variant} | {len(names)} ({','.join(names)}) | {ms(returns)} | {wins} | "
+                f"{f'{np.mean(shares):.2f}' if shares else '-'} |"
+            )
+
+
+if __name__ == "__main__":
+    main(sys.argv[1], *(int(a) for a in sys.argv[2:3]))
