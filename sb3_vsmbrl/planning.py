@@ -8,7 +8,8 @@ Letters used in shape comments:
     H  horizon; a rollout has H + 1 (state, action) pairs s_0..s_H, a_0..a_H
     S  observation dim, A action dim, Z the on-board model's state dim
 
-Tensors are time-major: ``(H+1, B, N, ...)``. The only Python loop is over the horizon.
+Tensors are time-major: ``(H+1, B, N, ...)``, or ``(H+1, B, R*N, ...)`` with R > 1 draws. The only Python loop is
+over the horizon.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from typing import NamedTuple
 
 import torch as th
 
-from sb3_vsmbrl.dynamics.base import OnboardModel
+from sb3_vsmbrl.dynamics.base import OnboardModel, is_int
 from sb3_vsmbrl.scoring import Scorer
 
 # (M, S) observations, (M, A) standard normal noise -> ((M, A) sampled actions, (M, A) mean actions), both in
@@ -29,7 +30,8 @@ ValueFn = Callable[[th.Tensor, th.Tensor], th.Tensor]
 
 
 class Rollout(NamedTuple):
-    """N imagined trajectories per env, time-major."""
+    """N imagined trajectories per env, time-major. With R > 1 draws every field has R * N columns where N is written
+    below: draw r of candidate n at column r * N + n."""
 
     obs: th.Tensor  # (H+1, B, N, S) s_t
     actions: th.Tensor  # (H+1, B, N, A) a_t ~ pi(. | s_t)
@@ -43,8 +45,8 @@ class Rollout(NamedTuple):
 
 class Plan(NamedTuple):
     actions: th.Tensor  # (B, A) first action of the best candidate (the policy's where every candidate is invalid)
-    best: th.Tensor  # (B,) index of the chosen candidate
-    scores: th.Tensor  # (B, N) -inf for invalid candidates
+    best: th.Tensor  # (B,) index of the chosen candidate (``scores.argmax`` unless ``consensus`` kept the mean one)
+    scores: th.Tensor  # (B, N) -inf for invalid candidates; the mean over the R draws
     valid: th.Tensor  # (B, N) bool: finite through the whole (alive part of the) rollout
     fallback: th.Tensor  # (B,) bool: no valid candidate, the policy's own action was used
     policy_mean: th.Tensor  # (B, A) the policy's mean action at s_0, for diagnostics
@@ -115,8 +117,9 @@ def shoot(
     """
     B, N, H, A = obs.shape[0], n_candidates, horizon, action_dim
     Bn, Nc, R = 1 if batch_invariant else B, 1 if common_noise else N, draws
-    if not (isinstance(R, int) and R >= 1):
-        raise ValueError(f"draws must be an int >= 1, got {draws!r}")
+    if not is_int(R) or R < 1:
+        raise ValueError(f"draws must be an integer >= 1, got {draws!r}")
+    R = int(R)
     if consensus and not include_mean:
         raise ValueError("consensus=True needs include_mean=True: it compares every candidate with the policy's mean one")
     D = model.noise_dim

@@ -812,8 +812,34 @@ def test_checkpoints_then_reevaluate_on_the_same_episodes(tmp_path, capsys):
     for step in steps[-2:]:
         assert by[step, "same"]["return_mean"] == by[step, "planner"]["return_mean"]
         assert by[step, "actor"]["override_share"] == "" and 0 <= float(by[step, "c3"]["override_share"]) <= 1
+    # A second call with another variant replaces its own rows and keeps the others.
+    reevaluate.reevaluate_run(run, {"n2": {"n_trajectories": 2}}, last=1)
+    again = _rows(run / "reevaluate.csv")
+    assert [(int(r["timesteps"]), r["variant"]) for r in again] == [
+        *[(steps[-2], name) for name in ("planner", "actor", "same", "c3")],
+        *[(steps[-1], name) for name in ("planner", "actor", "same", "c3", "n2")],
+    ]
+    assert {k: by[steps[-1], "planner"][k] for k in ("return_mean", "episodes")} == {
+        k: next(r for r in again if r["variant"] == "planner" and int(r["timesteps"]) == steps[-1])[k]
+        for k in ("return_mean", "episodes")
+    }
+    # Bad input is named before anything is evaluated.
+    for variants, kwargs, match in [
+        ({"typo": {"consensus_draw": 4}}, {}, "typo.*consensus_draw"),
+        ({"lr": {"learning_rate": 1e-3}}, {}, "lr.*learning_rate"),
+        ({"actor": {}}, {}, "reserved"),
+        ({"neg": {"consensus_draws": -1}}, {}, "neg.*consensus_draws"),
+        ({}, {"last": 0}, "last"),
+        ({}, {"n_episodes": 0}, "n_episodes"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            reevaluate.reevaluate_run(run, variants, **kwargs)
     with pytest.raises(ValueError, match="sac run"):
         reevaluate.reevaluate_run(tmp_path / sac.relpath, {})
+    # A redone run starts its checkpoints afresh: nothing is left from an earlier attempt.
+    (run / storage.CHECKPOINTS / "999999.zip").write_bytes(b"stale")
+    learn.run_job(spec, str(run), checkpoints=True)
+    assert [step for step, _ in reevaluate.checkpoints(run)] == steps
     shutil.rmtree(run / storage.CHECKPOINTS)
     with pytest.raises(ValueError, match="--checkpoints"):
         reevaluate.reevaluate_run(run, {})

@@ -224,7 +224,9 @@ def test_draws_score_by_the_mean_and_consensus_needs_every_draw(consensus):
 
 def test_draws_and_consensus_are_checked():
     args = (th.zeros(1, 1), NoisyModel(), noise_policy, critic, value_sum, 4, 1, 0.9)
-    with pytest.raises(ValueError, match="draws"):
-        shoot(*args, action_dim=1, draws=0)
+    for bad in (0, True, 2.0):
+        with pytest.raises(ValueError, match="draws"):
+            shoot(*args, action_dim=1, draws=bad)
+    assert shoot(*args, action_dim=1, draws=np.int64(2)).rollout.obs.shape == (2, 1, 8, 1)  # numpy integers count
     with pytest.raises(ValueError, match="include_mean"):
         shoot(*args, action_dim=1, draws=2, consensus=True)

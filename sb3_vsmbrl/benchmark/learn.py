@@ -32,6 +32,7 @@ import copy
 import json
 import os
 import platform
+import shutil
 import signal
 import sys
 import threading
@@ -189,14 +190,17 @@ def run_job(spec: RunSpec, run_dir: str | None = None, threads: int = 1, checkpo
             try:
                 (out / CHECKPOINTS).mkdir(parents=True, exist_ok=True)
                 model.save(out / CHECKPOINTS / f"{row['timesteps']}.zip")
-            except OSError:
-                pass
+            except OSError as error:  # the run goes on; its checkpoints are incomplete and the log says why
+                warnings.warn(f"{spec.relpath}: checkpoint at {row['timesteps']} steps not saved: {error}", stacklevel=1)
         if out is not None:
             try:
                 write_run(out, rows, diagnostics=diagnostics, evaluations=evaluations)
             except OSError:  # a Ray worker that cannot reach the driver's disk: the rows still come back
                 pass
 
+    if out is not None and checkpoints:
+        # A redone run's checkpoints are its own: none left from an earlier, unfinished attempt.
+        shutil.rmtree(out / CHECKPOINTS, ignore_errors=True)
     kwargs = copy.deepcopy(spec.kwargs)
     if spec.algo == "sac":
         model: Any = SAC(spec.policy, spec.env_id, seed=spec.seed, **kwargs)
@@ -490,8 +494,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--checkpoints",
         action="store_true",
-        help="save each run's model at every evaluation point (RUN/checkpoints/STEPS.zip, no replay buffer), for "
-        "python -m sb3_vsmbrl.benchmark reevaluate",
+        help="save the model of each run this command runs (SAC's too) at every evaluation point "
+        "(RUN/checkpoints/STEPS.zip, no replay buffer); VSMBRL's are for python -m sb3_vsmbrl.benchmark reevaluate. "
+        "Runs already finished are not run again, so they get none",
     )
     parser.add_argument(
         "--recorded",
@@ -593,6 +598,10 @@ def main(argv: list[str] | None = None) -> int:
         (out / "sweep.json").write_text(
             json.dumps({"command": command, "preset": preset.name, "runs": len(specs)}, indent=2, sort_keys=True)
         )
+        if args.checkpoints:
+            finished = sum(is_done(out / spec.relpath, spec) for spec in specs)
+            if finished:
+                print(f"--checkpoints: {finished} runs are finished already and are not run again: no checkpoints for them")
         start = time.perf_counter()
         try:
             status = run_sweep(specs, out, args.workers, args.threads, args.ray_address, checkpoints=args.checkpoints)

@@ -1,11 +1,12 @@
 """``python -m sb3_vsmbrl.benchmark reevaluate RUN_DIR ... --variant NAME=JSON``: evaluate the models a ``learn
 --checkpoints`` run saved again, under other planner settings, on the same episodes.
 
-A setting that only changes how a trained VSMBRL acts (``consensus_draws``, ``n_trajectories``, ``horizon``,
-``scoring``, ``q_reduction``) can be compared on identical training this way: every checkpoint is loaded once per
-variant (``VSMBRL.load(zip, **overrides)``), and every variant, the saved settings ("planner") and the actor alone
-("actor") play the same episodes (the same evaluation env seed for all of them at a checkpoint). One
-``reevaluate.csv`` per run folder: a row per (checkpoint, variant).
+A setting that only changes how a trained VSMBRL acts (:data:`ACTING_SETTINGS`: ``consensus_draws``,
+``n_trajectories``, ``horizon``, ``scoring``, ``q_reduction``, ``common_noise``) can be compared on identical training
+this way: every checkpoint is loaded once per variant (``VSMBRL.load(zip, **overrides)``), and every variant, the
+saved settings ("planner") and the actor alone ("actor") play the same episodes (the same evaluation env seed for
+all of them at a checkpoint). One ``reevaluate.csv`` per run folder: a row per (checkpoint, variant); a later call
+replaces the rows it evaluates again and keeps the others.
 """
 
 from __future__ import annotations
@@ -21,10 +22,12 @@ from typing import Any
 from sb3_vsmbrl.benchmark.specs import parse_variant
 from sb3_vsmbrl.benchmark.storage import CHECKPOINTS
 
-__all__ = ["FIELDS", "checkpoints", "main", "reevaluate_run"]
+__all__ = ["ACTING_SETTINGS", "FIELDS", "checkpoints", "main", "reevaluate_run"]
 
+#: The VSMBRL settings a variant may override: the ones that change how a trained agent acts, not how it learned.
+ACTING_SETTINGS = ("consensus_draws", "n_trajectories", "horizon", "scoring", "q_reduction", "common_noise")
 #: Columns of ``reevaluate.csv``; ``override_share`` is the share of the variant's deterministic plans that did not
-#: take the policy's mean action (empty for the actor alone).
+#: take the policy's mean action (empty for the actor alone, and where no plan was made: a model not fitted yet).
 FIELDS = ("timesteps", "variant", "return_mean", "return_std", "length_mean", "episodes", "override_share")
 #: Evaluation envs are seeded with the run's seed plus this plus the checkpoint's step: other start states than the
 #: run's own evaluations (seed + 10_000 and + 20_000, drawn on from one stream), the same for every variant.
@@ -62,19 +65,33 @@ def reevaluate_run(
     from sb3_vsmbrl import VSMBRL
     from sb3_vsmbrl.envs import dense_eval_kwargs
 
+    if n_episodes is not None and n_episodes < 1:
+        raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
+    if last is not None and last < 1:
+        raise ValueError(f"last must be >= 1, got {last}")
+    for name, overrides in variants.items():
+        wrong = sorted(set(overrides) - set(ACTING_SETTINGS))
+        if name in ("planner", "actor") or wrong:
+            why = "is a reserved name" if not wrong else f"sets {wrong}, which do not change how a trained agent acts"
+            raise ValueError(f"variant {name!r} {why}; a variant may set {list(ACTING_SETTINGS)}")
     done_path = run_dir / "done.json"
     if not done_path.exists():
-        raise ValueError(f"run_dir: {run_dir} has no done.json (not a finished run)")
+        raise ValueError(f"runs: {run_dir} has no done.json (not a finished run)")
     spec = json.loads(done_path.read_text())["spec"]
     if not spec["method"].startswith(("value_sum", "reward_sum", "reward_value")):
-        raise ValueError(f"run_dir: {run_dir} is a {spec['method']} run; only VSMBRL runs have a planner to vary")
+        raise ValueError(f"runs: {run_dir} is a {spec['method']} run; only VSMBRL runs have a planner to vary")
     saved = checkpoints(run_dir)
     if not saved:
-        raise ValueError(f"run_dir: {run_dir} has no {CHECKPOINTS}/*.zip (run learn with --checkpoints)")
+        raise ValueError(f"runs: {run_dir} has no {CHECKPOINTS}/*.zip (run learn with --checkpoints)")
     if last is not None:
         saved = saved[-last:]
-    episodes = n_episodes or int(spec["n_eval_episodes"])
+    episodes = int(spec["n_eval_episodes"]) if n_episodes is None else n_episodes
     env_id, seed = spec["env_id"], int(spec["seed"])
+    for name, overrides in variants.items():  # every variant's values checked before any evaluation
+        try:
+            VSMBRL.load(saved[0][1], device="cpu", **overrides)
+        except ValueError as error:
+            raise ValueError(f"variant {name!r}: {error}") from error
     rows: list[dict[str, Any]] = []
     for steps, path in saved:
         for name, overrides in {"planner": {}, "actor": {}, **variants}.items():
@@ -100,10 +117,19 @@ def reevaluate_run(
                     "override_share": overridden / made if name != "actor" and made > 0 else None,
                 }
             )
-    with open(run_dir / "reevaluate.csv", "w", newline="") as file:
+    path = run_dir / "reevaluate.csv"
+    done = {(row["timesteps"], row["variant"]) for row in rows}
+    kept: list[dict[str, Any]] = []
+    if path.exists():
+        with open(path, newline="") as file:
+            kept = [r for r in csv.DictReader(file) if (int(r["timesteps"]), r["variant"]) not in done]
+    # Per checkpoint: the saved planner, the actor, then the variants in the order they were first evaluated.
+    first = {"planner": 0, "actor": 1}
+    merged = sorted([*kept, *rows], key=lambda r: (int(r["timesteps"]), first.get(r["variant"], 2)))
+    with open(path, "w", newline="") as file:
         writer = csv.DictWriter(file, fieldnames=FIELDS)
         writer.writeheader()
-        writer.writerows(rows)
+        writer.writerows(merged)
     return rows
 
 
@@ -119,10 +145,11 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         default=[],
         metavar="NAME=JSON",
-        help="load overrides, e.g. consensus4='{\"consensus_draws\": 4}' (repeatable)",
+        help=f"load overrides of acting settings ({', '.join(ACTING_SETTINGS)}), "
+        "e.g. consensus4='{\"consensus_draws\": 4}' (repeatable)",
     )
-    parser.add_argument("--episodes", type=int, help="episodes per checkpoint and variant (default: the run's own)")
-    parser.add_argument("--last", type=int, help="only the last this many checkpoints of each run")
+    parser.add_argument("--episodes", type=int, help="episodes per checkpoint and variant, >= 1 (default: the run's own)")
+    parser.add_argument("--last", type=int, help="only the last this many checkpoints of each run, >= 1 (default: all)")
     return parser
 
 
@@ -132,13 +159,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         for text in args.variant:
             name, overrides = parse_variant(text)
-            if name in variants or name in ("planner", "actor"):
-                raise ValueError(f"--variant {name!r} is given twice or is a reserved name (planner, actor)")
+            if name in variants:
+                raise ValueError(f"--variant {name!r} is given twice")
             variants[name] = overrides
+        print(f"{'run':60s} {'steps':>7}  {'variant':14s} {'return':>10}")
         for run in args.runs:
             rows = reevaluate_run(Path(run), variants, args.episodes, args.last)
             for row in rows:
-                print(f"{run}  {row['timesteps']:>7}  {row['variant']:14s} {row['return_mean']:10.1f}")
+                print(f"{run:60s} {row['timesteps']:>7}  {row['variant']:14s} {row['return_mean']:10.1f}")
     except ValueError as error:
         raise SystemExit(f"reevaluate: {error}") from error
     return 0

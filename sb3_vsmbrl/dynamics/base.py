@@ -1,7 +1,8 @@
 """The one interface every on-board model implements, and the only one the planner sees.
 
-Letters: ``M`` rows (the planner passes B*N, envs times candidates), ``S`` obs dim, ``A`` action dim,
-``Z`` the model's own state size (Z == S for a learned model that works on observations).
+Letters: ``M`` rows (the planner passes B*R*N: envs times model draws, 1 unless it asks for more, times
+candidates), ``S`` obs dim, ``A`` action dim, ``Z`` the model's own state size (Z == S for a learned model that works
+on observations).
 Actions are always in the policy's squashed space [-1, 1]; a model that needs env units rescales.
 """
 

@@ -178,10 +178,13 @@ class VSMBRL(SAC):
         the model's draws, so they differ by their first action (see :func:`sb3_vsmbrl.planning.shoot`); False
         draws independent noise for every candidate and step
     :param consensus_draws: 0 (the paper) takes the best-scoring candidate in deterministic plans too; R >= 1 rolls
-        every candidate of a deterministic plan out under R draws of the model (and of the policy after a_0),
-        scores it by their mean, and overrides the policy's mean action only with a candidate that beats it under
-        every draw (see ``consensus`` in :func:`sb3_vsmbrl.planning.shoot`); training plans are unchanged. Opt-in,
-        measured in docs/benchmarks.md; ``VSMBRL.load(path, consensus_draws=R)`` switches it on a trained model
+        every candidate of a deterministic plan out under R draws of the learned model (which elite, which
+        aleatoric sample; with ``common_noise`` the policy's mean continues every candidate after a_0, otherwise
+        its noise is drawn anew too), scores it by their mean, and overrides the policy's mean action only with a
+        candidate that beats it under every draw (see ``consensus`` in :func:`sb3_vsmbrl.planning.shoot`). Training
+        plans are unchanged, so ``VSMBRL.load(path, consensus_draws=R)`` switches it on a trained model. For
+        learned models: the exact simulator has no draws, so its R rollouts are the same one at R times the cost.
+        Opt-in; measured in docs/benchmarks.md
     :param termination_fn: ``(obs, actions, next_obs) -> bool tensor`` for learned-model rollouts; None looks the
         env id up in :mod:`sb3_vsmbrl.envs.termination`
     :param env_id: registered id of the env, used to pick the termination function and the simulator; inferred
@@ -422,7 +425,7 @@ class VSMBRL(SAC):
             common_noise=self.common_noise,
             # A deterministic action is a function of its own observation, not of the rest of the batch.
             batch_invariant=deterministic,
-            draws=self.consensus_draws if deterministic and self.consensus_draws > 0 else 1,
+            draws=int(self.consensus_draws) if deterministic and self.consensus_draws > 0 else 1,
             consensus=deterministic and self.consensus_draws > 0,
         )
 
