@@ -93,6 +93,8 @@ def test_dynamics_kwargs_of_the_wrong_model_are_named():
         (dict(common_noise="yes"), "common_noise"),
         (dict(consensus_draws=-1), "consensus_draws"),
         (dict(consensus_draws=2.0), "consensus_draws"),
+        (dict(eval_n_trajectories=0), "eval_n_trajectories"),
+        (dict(eval_n_trajectories=1.5), "eval_n_trajectories"),
         (dict(dynamics_kwargs=dict(hidden_size=0)), "hidden_size"),
         (dict(dynamics_kwargs=dict(learning_rate=-1e-3)), "learning_rate"),
         (dict(dynamics_kwargs=dict(max_train_samples=0)), "max_train_samples"),

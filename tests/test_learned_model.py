@@ -116,3 +116,17 @@ def test_consensus_draws_change_deterministic_plans_only_and_load_switches_them_
     per_draw = per_draw.reshape(2, 4, tiny["n_trajectories"])  # (B, R, N)
     for row, best in enumerate(plan.best.tolist()):
         assert best == 0 or (per_draw[row, :, best] > per_draw[row, :, 0]).all()
+
+
+def test_eval_n_trajectories_widens_deterministic_plans_only(tiny, tmp_path):
+    model = VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, **tiny).learn(200)
+    model.save(tmp_path / "m")
+    wide = VSMBRL.load(tmp_path / "m", eval_n_trajectories=7)
+    obs = th.tensor([[0.1, 0.9, -0.4], [1.0, 0.0, 2.0]])
+    assert wide.plan(obs, deterministic=True).scores.shape == (2, 7)
+    wide._train_generator.set_state(model._train_generator.get_state())
+    a, b = model.plan(obs), wide.plan(obs)  # training plans keep n_trajectories and draw the same numbers
+    assert b.scores.shape == (2, tiny["n_trajectories"]) and th.equal(a.actions, b.actions)
+    assert wide.n_imagined_updates(1) == model.n_imagined_updates(1)
+    with pytest.raises(ValueError, match="eval_n_trajectories"):
+        VSMBRL.load(tmp_path / "m", eval_n_trajectories=0)

@@ -1,12 +1,12 @@
 """``python -m sb3_vsmbrl.benchmark reevaluate RUN_DIR ... --variant NAME=JSON``: evaluate the models a ``learn
 --checkpoints`` run saved again, under other planner settings, on the same episodes.
 
-A setting that only changes how a trained VSMBRL acts (:data:`ACTING_SETTINGS`: ``consensus_draws``,
-``n_trajectories``, ``horizon``, ``scoring``, ``q_reduction``, ``common_noise``) can be compared on identical training
-this way: every checkpoint is loaded once per variant (``VSMBRL.load(zip, **overrides)``), and every variant, the
-saved settings ("planner") and the actor alone ("actor") play the same episodes (the same evaluation env seed for
-all of them at a checkpoint). One ``reevaluate.csv`` per run folder: a row per (checkpoint, variant); a later call
-replaces the rows it evaluates again and keeps the others.
+A setting that only changes how a trained VSMBRL acts (:data:`ACTING_SETTINGS`: ``eval_n_trajectories``,
+``consensus_draws``, ``n_trajectories``, ``horizon``, ``scoring``, ``q_reduction``, ``common_noise``) can be compared
+on identical training this way: every checkpoint is loaded once per variant (``VSMBRL.load(zip, **overrides)``),
+and every variant, the saved settings ("planner") and the actor alone ("actor") play the same episodes (the same
+evaluation env seed for all of them at a checkpoint). One ``reevaluate.csv`` per run folder: a row per (checkpoint,
+variant); a later call replaces the rows it evaluates again and keeps the others.
 """
 
 from __future__ import annotations
@@ -25,7 +25,15 @@ from sb3_vsmbrl.benchmark.storage import CHECKPOINTS
 __all__ = ["ACTING_SETTINGS", "FIELDS", "checkpoints", "main", "reevaluate_run"]
 
 #: The VSMBRL settings a variant may override: the ones that change how a trained agent acts, not how it learned.
-ACTING_SETTINGS = ("consensus_draws", "n_trajectories", "horizon", "scoring", "q_reduction", "common_noise")
+ACTING_SETTINGS = (
+    "eval_n_trajectories",
+    "consensus_draws",
+    "n_trajectories",
+    "horizon",
+    "scoring",
+    "q_reduction",
+    "common_noise",
+)
 #: Columns of ``reevaluate.csv``; ``override_share`` is the share of the variant's deterministic plans that did not
 #: take the policy's mean action (empty for the actor alone, and where no plan was made: a model not fitted yet).
 FIELDS = ("timesteps", "variant", "return_mean", "return_std", "length_mean", "episodes", "override_share")

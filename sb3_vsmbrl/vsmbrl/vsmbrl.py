@@ -96,6 +96,7 @@ SETTINGS = (
     "termination_fn",
     "common_noise",
     "consensus_draws",
+    "eval_n_trajectories",
 )
 
 
@@ -121,6 +122,9 @@ def check_settings(**settings: Any) -> None:
     batch = settings["batch_size"] if settings["imagined_batch_size"] is None else settings["imagined_batch_size"]
     if not is_int(batch) or batch < 1:
         raise ValueError(f"imagined_batch_size must be an integer >= 1, got {batch!r}")
+    eval_n = settings["eval_n_trajectories"]
+    if eval_n is not None and (not is_int(eval_n) or eval_n < 1):
+        raise ValueError(f"eval_n_trajectories must be None or an integer >= 1, got {eval_n!r}")
     per_step = settings["imagined_updates_per_step"]
     if per_step is not None and (not is_int(per_step) or per_step < 0):
         raise ValueError(f"imagined_updates_per_step must be None or an integer >= 0, got {per_step!r}")
@@ -185,6 +189,10 @@ class VSMBRL(SAC):
         plans are unchanged, so ``VSMBRL.load(path, consensus_draws=R)`` switches it on a trained model. For
         learned models: the exact simulator has no draws, so its R rollouts are the same one at R times the cost.
         Opt-in; measured in docs/benchmarks.md
+    :param eval_n_trajectories: candidates of a deterministic plan (evaluation, deployment); None uses
+        ``n_trajectories`` (the paper). Training plans and the imagined updates keep ``n_trajectories``, so
+        ``VSMBRL.load(path, eval_n_trajectories=16)`` changes how a trained agent acts and nothing of how it learns.
+        Opt-in; measured in docs/benchmarks.md
     :param termination_fn: ``(obs, actions, next_obs) -> bool tensor`` for learned-model rollouts; None looks the
         env id up in :mod:`sb3_vsmbrl.envs.termination`
     :param env_id: registered id of the env, used to pick the termination function and the simulator; inferred
@@ -233,6 +241,7 @@ class VSMBRL(SAC):
         imagined_warmup: int = 2_000,
         common_noise: bool = True,
         consensus_draws: int = 0,
+        eval_n_trajectories: int | None = None,
         termination_fn: TerminationFn | None = None,
         env_id: str | None = None,
         dynamics_kwargs: dict[str, Any] | None = None,
@@ -298,6 +307,7 @@ class VSMBRL(SAC):
         self.imagined_warmup = imagined_warmup
         self.common_noise = common_noise
         self.consensus_draws = consensus_draws
+        self.eval_n_trajectories = eval_n_trajectories
         self.termination_fn = termination_fn
         self.env_id = env_id
         self.dynamics_kwargs = dynamics_kwargs or {}
@@ -410,13 +420,16 @@ class VSMBRL(SAC):
             generator = self._train_generator
         policy_fn, value_fn = self._planner_fns()
         self._sync_normalization()
+        n_candidates = self.n_trajectories
+        if deterministic and self.eval_n_trajectories is not None:
+            n_candidates = int(self.eval_n_trajectories)
         return shoot(
             obs,
             self.dynamics_model,
             policy_fn,
             value_fn,
             self.scorer,
-            self.n_trajectories,
+            n_candidates,
             self.horizon,
             self.gamma,
             generator=generator,
