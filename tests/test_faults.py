@@ -99,7 +99,10 @@ def test_nan_critic_weights_fall_back_to_the_policy_and_are_counted(tiny):
 def test_nan_model_weights_fall_back_and_keep_d1_clean(tiny):
     model = VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, **{**tiny, "model_train_freq": 10**6}).learn(150)
     assert model.dynamics_model.ready()
-    _poison(model.dynamics_model.ensemble)
+    # A weight every prediction goes through (the log-variance bounds come first in parameters(), and mean
+    # predictions, the default, never read them).
+    with th.no_grad():
+        model.dynamics_model.ensemble.hidden[0].weight.fill_(np.nan)
     model.dynamics_model.ensemble._elite_cache.invalidate()
     size = model.imagined_buffer.size()
     with pytest.warns(UserWarning, match="policy's own action"):

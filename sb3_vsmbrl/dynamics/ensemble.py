@@ -201,7 +201,8 @@ class EnsembleDynamics(OnboardModel):
         the cost of a fit on long runs; None uses all of D2 every time
     :param bootstrap: each member trains on its own bootstrap resample of the training split (drawn once per fit)
         instead of a reshuffle of the same data
-    :param aleatoric_noise: imagined steps sample the chosen elite's Gaussian; False uses its mean prediction
+    :param aleatoric_noise: True: imagined steps sample the chosen elite's Gaussian (PETS's TS1); False (the default,
+        by measurement in docs/benchmarks.md): its mean prediction
     """
 
     def __init__(
@@ -224,7 +225,7 @@ class EnsembleDynamics(OnboardModel):
         updates_per_fit: int = 100,
         max_train_samples: int | None = 10_000,
         bootstrap: bool = False,
-        aleatoric_noise: bool = True,
+        aleatoric_noise: bool = False,
     ) -> None:
         if isinstance(holdout_ratio, bool) or not isinstance(holdout_ratio, (int, float)) or not 0.0 < holdout_ratio < 1.0:
             raise ValueError(f"dynamics_kwargs: holdout_ratio must be in (0, 1), got {holdout_ratio!r}")
