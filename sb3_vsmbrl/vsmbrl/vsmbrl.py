@@ -122,12 +122,10 @@ def check_settings(**settings: Any) -> None:
     batch = settings["batch_size"] if settings["imagined_batch_size"] is None else settings["imagined_batch_size"]
     if not is_int(batch) or batch < 1:
         raise ValueError(f"imagined_batch_size must be an integer >= 1, got {batch!r}")
-    eval_n = settings["eval_n_trajectories"]
-    if eval_n is not None and (not is_int(eval_n) or eval_n < 1):
-        raise ValueError(f"eval_n_trajectories must be None or an integer >= 1, got {eval_n!r}")
-    per_step = settings["imagined_updates_per_step"]
-    if per_step is not None and (not is_int(per_step) or per_step < 0):
-        raise ValueError(f"imagined_updates_per_step must be None or an integer >= 0, got {per_step!r}")
+    for name, low in (("imagined_updates_per_step", 0), ("eval_n_trajectories", 1)):  # None means a default
+        value = settings[name]
+        if value is not None and (not is_int(value) or value < low):
+            raise ValueError(f"{name} must be None or an integer >= {low}, got {value!r}")
     if batch > settings["imagined_buffer_size"]:
         raise ValueError(
             f"imagined_batch_size={batch} is larger than imagined_buffer_size="
