@@ -1,11 +1,13 @@
-"""When a learning curve is evaluated: one callback for the benchmark's runs and the demo."""
+"""When a learning curve is evaluated, and on what: one callback for the benchmark's runs and the demo, and the
+benchmark's evaluation env and episodes (its learning runs and ``reevaluate`` alike)."""
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import Any, cast
 
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import DummyVecEnv
 
 
 class PeriodicEvaluation(BaseCallback):
@@ -38,3 +40,23 @@ class PeriodicEvaluation(BaseCallback):
     def _on_training_end(self) -> None:
         if self.evaluated_at != self.model.num_timesteps:
             self._evaluate()
+
+
+def make_eval_env(env_id: str, seed: int) -> DummyVecEnv:
+    """One Monitor-wrapped env of ``env_id`` paying the dense reward (a sparse id's evaluation), seeded with ``seed``."""
+    import gymnasium as gym
+    from stable_baselines3.common.monitor import Monitor
+
+    from sb3_vsmbrl.envs import dense_eval_kwargs
+
+    env = DummyVecEnv([lambda: Monitor(gym.make(env_id, **dense_eval_kwargs(env_id)))])
+    env.seed(seed)
+    return env
+
+
+def episodes(agent: Any, env: DummyVecEnv, n_episodes: int) -> tuple[list[float], list[int]]:
+    """Every return and length of ``n_episodes`` deterministic episodes of ``agent`` (a model or a policy)."""
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    result = evaluate_policy(agent, env, n_eval_episodes=n_episodes, deterministic=True, return_episode_rewards=True)
+    return cast(tuple[list[float], list[int]], result)

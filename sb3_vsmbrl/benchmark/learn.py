@@ -45,7 +45,7 @@ from contextlib import contextmanager
 from dataclasses import asdict
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
 from sb3_vsmbrl.benchmark.report import PAPER_TABLE, aggregate
 
@@ -130,17 +130,12 @@ def run_job(spec: RunSpec, run_dir: str | None = None, threads: int = 1, checkpo
         the ``diagnostics.csv`` rows (:data:`DIAGNOSTIC_FIELDS`; empty for SAC), and every episode's return and
         length (``evaluations.npz``: ``timesteps`` (T,), ``results``, ``ep_lengths`` and ``policy_results`` (T, episodes))
     """
-    import gymnasium as gym
     import torch as th
     from stable_baselines3 import SAC
-    from stable_baselines3.common.evaluation import evaluate_policy
-    from stable_baselines3.common.monitor import Monitor
-    from stable_baselines3.common.vec_env import DummyVecEnv
 
     import sb3_vsmbrl
     from sb3_vsmbrl import VSMBRL
-    from sb3_vsmbrl.envs import dense_eval_kwargs
-    from sb3_vsmbrl.evaluation import PeriodicEvaluation
+    from sb3_vsmbrl.evaluation import PeriodicEvaluation, episodes, make_eval_env
 
     th.set_num_threads(threads)
     out = Path(run_dir) if run_dir is not None else None
@@ -148,28 +143,17 @@ def run_job(spec: RunSpec, run_dir: str | None = None, threads: int = 1, checkpo
     diagnostics: list[dict[str, float | None]] = []
     evaluations: dict[str, list[Any]] = {"timesteps": [], "results": [], "ep_lengths": [], "policy_results": []}
 
-    def make_eval_env(seed: int) -> DummyVecEnv:
-        env = DummyVecEnv([lambda: Monitor(gym.make(spec.env_id, **dense_eval_kwargs(spec.env_id)))])
-        env.seed(seed)
-        return env
-
     # Evaluation episodes draw their start states from their own stream, the same for every method of a seed; the
     # actor-alone evaluation has a stream of its own, so it leaves the planner's evaluation episodes unchanged.
-    eval_env, policy_env = make_eval_env(spec.seed + 10_000), make_eval_env(spec.seed + 20_000)
+    eval_env, policy_env = make_eval_env(spec.env_id, spec.seed + 10_000), make_eval_env(spec.env_id, spec.seed + 20_000)
     clock = {"start": time.perf_counter(), "eval": 0.0}
-
-    def episodes(agent: Any, env: DummyVecEnv) -> tuple[list[float], list[int]]:
-        result = evaluate_policy(
-            agent, env, n_eval_episodes=spec.n_eval_episodes, deterministic=True, return_episode_rewards=True
-        )
-        return cast(tuple[list[float], list[int]], result)
 
     def evaluate(model: Any) -> None:
         start = time.perf_counter()
         before = model.training_diagnostics() if spec.algo == "vsmbrl" else {}
-        returns, lengths = episodes(model, eval_env)
+        returns, lengths = episodes(model, eval_env, spec.n_eval_episodes)
         after = model.training_diagnostics() if spec.algo == "vsmbrl" else {}
-        policy_returns = episodes(model.policy, policy_env)[0] if spec.algo == "vsmbrl" else returns
+        policy_returns = episodes(model.policy, policy_env, spec.n_eval_episodes)[0] if spec.algo == "vsmbrl" else returns
         clock["eval"] += time.perf_counter() - start
         row = {
             "timesteps": int(model.num_timesteps),
@@ -337,6 +321,8 @@ def run_sweep(
     todo = [s for s in specs if not is_done(out / s.relpath, s)]
     status: dict[str, list[RunSpec]] = {"skipped": [s for s in specs if s not in todo], "finished": [], "failed": []}
     report(f"{len(specs)} runs: {len(status['skipped'])} already finished, {len(todo)} to run -> {out}")
+    if checkpoints and status["skipped"]:
+        report(f"--checkpoints: the {len(status['skipped'])} finished runs are not run again, so they get no checkpoints")
     if not todo:
         return status
     total = len(todo)
@@ -598,10 +584,6 @@ def main(argv: list[str] | None = None) -> int:
         (out / "sweep.json").write_text(
             json.dumps({"command": command, "preset": preset.name, "runs": len(specs)}, indent=2, sort_keys=True)
         )
-        if args.checkpoints:
-            finished = sum(is_done(out / spec.relpath, spec) for spec in specs)
-            if finished:
-                print(f"--checkpoints: {finished} runs are finished already and are not run again: no checkpoints for them")
         start = time.perf_counter()
         try:
             status = run_sweep(specs, out, args.workers, args.threads, args.ray_address, checkpoints=args.checkpoints)

@@ -64,14 +64,11 @@ def reevaluate_run(
     :return: the ``reevaluate.csv`` rows (:data:`FIELDS`), also written there
     :raises ValueError: for a folder without a finished VSMBRL run or without checkpoints
     """
-    import gymnasium as gym
     import numpy as np
-    from stable_baselines3.common.evaluation import evaluate_policy
-    from stable_baselines3.common.monitor import Monitor
-    from stable_baselines3.common.vec_env import DummyVecEnv
 
     from sb3_vsmbrl import VSMBRL
-    from sb3_vsmbrl.envs import dense_eval_kwargs
+    from sb3_vsmbrl.evaluation import episodes as play
+    from sb3_vsmbrl.evaluation import make_eval_env
 
     if n_episodes is not None and n_episodes < 1:
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
@@ -103,14 +100,11 @@ def reevaluate_run(
     rows: list[dict[str, Any]] = []
     for steps, path in saved:
         for name, overrides in {"planner": {}, "actor": {}, **variants}.items():
-            env = DummyVecEnv([lambda: Monitor(gym.make(env_id, **dense_eval_kwargs(env_id)))])
-            env.seed(seed + SEED_OFFSET + steps)
+            env = make_eval_env(env_id, seed + SEED_OFFSET + steps)
             model = VSMBRL.load(path, device="cpu", **overrides)
             before = dict(model.plan_stats)  # the training run's counters: only this evaluation's plans count
             agent: Any = model.policy if name == "actor" else model
-            returns, lengths = evaluate_policy(
-                agent, env, n_eval_episodes=episodes, deterministic=True, return_episode_rewards=True
-            )
+            returns, lengths = play(agent, env, episodes)
             env.close()
             made = model.plan_stats["deterministic_plans"] - before["deterministic_plans"]
             overridden = model.plan_stats["mean_overridden"] - before["mean_overridden"]
