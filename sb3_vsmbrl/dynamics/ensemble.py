@@ -20,6 +20,10 @@ from sb3_vsmbrl.dynamics.base import ModelStep, OnboardModel, is_int
 from sb3_vsmbrl.envs.termination import TerminationFn
 from sb3_vsmbrl.optim import fused_adam_supported
 
+#: (K, in, out) weights and (K, 1, out) biases per layer; per elite, its layers' (in, out) and (1, out) views; the
+#: (O,) output scale
+EliteLayers = tuple[list[tuple[th.Tensor, th.Tensor]], list[list[tuple[th.Tensor, th.Tensor]]], th.Tensor]
+
 
 class EnsembleLinear(nn.Module):
     """E independent linear layers applied in one batched matmul: (E, M, in) -> (E, M, out)."""
@@ -75,16 +79,17 @@ class ProbabilisticEnsemble(nn.Module):
         self.register_buffer("out_std", th.ones(out_dim))
         self.register_buffer("elites", th.arange(n_elites))
         self.register_buffer("n_fits", th.zeros((), dtype=th.long))
-        self._elite_cache: VersionCache[tuple[list[tuple[th.Tensor, th.Tensor]], th.Tensor]] = VersionCache()
+        self._elite_cache: VersionCache[EliteLayers] = VersionCache()
 
     def forward(self, x: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """(E, M, D) raw inputs -> mean, log-variance, each (E, M, O), in normalised output units."""
         return self._run(x, [(layer.weight, layer.bias) for layer in (*self.hidden, self.head)])
 
-    def _elite_layers(self) -> tuple[list[tuple[th.Tensor, th.Tensor]], th.Tensor]:
+    def _elite_layers(self) -> EliteLayers:
         """The elites' layers for sampling, (K, in, out) weights and (K, 1, out) biases, with the normalisers folded
-        in: the first layer takes raw inputs and the head's mean half gives raw outputs. Also the (O,) output scale,
-        which the (normalised) standard deviation still needs.
+        in: the first layer takes raw inputs and the head's mean half gives raw outputs; the same layers as K lists
+        of per-elite views, (in, out) and (1, out), so that a plan on one draw indexes no tensor; and the (O,)
+        output scale, which the (normalised) standard deviation still needs.
 
         Copied once per weight change (:class:`sb3_vsmbrl.cache.VersionCache`): tensor version counters move on
         every in-place write (optimizer steps, ``load_state_dict``, the normalisers and the elite choice of a fit),
@@ -93,7 +98,7 @@ class ProbabilisticEnsemble(nn.Module):
         layers = (*self.hidden, self.head)
         norms = (self.elites, self.in_mean, self.in_std, self.out_mean, self.out_std)
 
-        def build() -> tuple[list[tuple[th.Tensor, th.Tensor]], th.Tensor]:
+        def build() -> EliteLayers:
             copies = [(layer.weight[self.elites].clone(), layer.bias[self.elites].clone()) for layer in layers]
             # x_norm @ W + b = x @ (W / std[:, None]) + (b - (mean / std) @ W)
             w0, b0 = copies[0]
@@ -103,7 +108,8 @@ class ProbabilisticEnsemble(nn.Module):
             out_dim = self.out_std.shape[0]
             wh[..., :out_dim] *= self.out_std
             bh[..., :out_dim] = bh[..., :out_dim] * self.out_std + self.out_mean
-            return copies, self.out_std.clone()
+            per_elite = [[(weight[k], bias[k]) for weight, bias in copies] for k in range(len(self.elites))]
+            return copies, per_elite, self.out_std.clone()
 
         return self._elite_cache.get((*norms, *(p for layer in layers for p in (layer.weight, layer.bias))), build)
 
@@ -140,15 +146,15 @@ class ProbabilisticEnsemble(nn.Module):
         G = noise.shape[0]
         per = M // G
         pick = (0.5 * (1.0 + th.erf(noise[:, 0] / math.sqrt(2.0))) * K).long().clamp_(0, K - 1)  # (G,) elite slot
-        layers, out_std = self._elite_layers()
+        layers, per_elite, out_std = self._elite_layers()
         if G == 1 and x.device.type == "cpu":
-            # One draw for every row (common noise, one env): index the elite's weights as views, plain matmuls.
+            # One draw for every row (common noise, one env): the elite's own layers, plain matmuls.
             # (Reading the index is free on the CPU; on an accelerator the gather below avoids a sync.)
-            k = int(pick[0])
+            elite = per_elite[int(pick[0])]
             h = x
-            for weight, bias in layers[:-1]:
-                h = F.silu(th.addmm(bias[k], h, weight[k]))
-            head = th.addmm(layers[-1][1][k], h, layers[-1][0][k])  # (M, 2 O)
+            for weight, bias in elite[:-1]:
+                h = F.silu(th.addmm(bias, h, weight))
+            head = th.addmm(elite[-1][1], h, elite[-1][0])  # (M, 2 O)
         elif G <= self.GATHER_GROUPS:
             # Each group runs its own elite on its own rows: one batched matmul over G gathered weight sets.
             h = x.view(G, per, -1)  # (G, per, D)
