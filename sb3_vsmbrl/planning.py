@@ -58,13 +58,15 @@ def _draw(generator: th.Generator | None, like: th.Tensor, *shape: int) -> th.Te
 
 
 def _rows(noise: th.Tensor, B: int, N: int) -> th.Tensor:
-    """(B', N', D) draws with B' in {1, B} and N' in {1, N} -> (G, D), one draw per contiguous group of M / G rows.
+    """(T, B', N', D) draws with B' in {1, B} and N' in {1, N} -> (T, G, D), one draw per contiguous group of M / G
+    rows at each of the T steps.
 
     Rows are env-major (row b*N + n), so a draw shared by the N candidates of an env covers a contiguous group.
     """
-    if noise.shape[1] == 1:
-        return noise.expand(B, 1, -1).reshape(B, -1) if noise.shape[0] != 1 else noise.reshape(1, -1)
-    return noise.expand(B, N, -1).reshape(B * N, -1)
+    T, Bp, Np, D = noise.shape
+    if Np == 1:
+        return noise.expand(T, B, 1, D).reshape(T, B, D) if Bp != 1 else noise.reshape(T, 1, D)
+    return noise.expand(T, B, N, D).reshape(T, B * N, D)
 
 
 def shoot(
@@ -134,11 +136,22 @@ def shoot(
     mean_row = th.zeros(E, N, 1, dtype=th.bool, device=obs.device)
     mean_row[:, 0] = include_mean
     mean_row = mean_row.reshape(E * N, 1)  # (M, 1)
+    # Each step's rows of noise, laid out once for the whole horizon (views of one tensor each).
+    first = eps0.unsqueeze(0).expand(1, Bn, R, N, A)
+    policy_noise = th.cat([first, eps.expand(H, Bn, R, N, A)]).expand(H + 1, B, R, N, A).reshape(H + 1, E * N, A).unbind(0)
+    step_noise: list[th.Tensor | None] = [None] * (H + 1)
+    if model_noise is not None:
+        # (H+1, B', R, N', D) -> (H+1, G, D); R == 1 keeps B' == 1 as one group (one draw for the whole batch)
+        grouped = (
+            _rows(model_noise[:, :, 0], B, N)
+            if R == 1
+            else _rows(model_noise.expand(H + 1, B, R, Nc, D).reshape(H + 1, E, Nc, D), E, N)
+        )
+        step_noise = list(grouped.unbind(0))
     steps: list[tuple[th.Tensor, ...]] = []
     policy_first = policy_mean = None
     for t in range(H + 1):
-        noise = (eps0 if t == 0 else eps[t - 1]).expand(B, R, N, A).reshape(E * N, A)  # (M, A)
-        sampled, mean = policy_fn(s, noise)  # (M, A) each
+        sampled, mean = policy_fn(s, policy_noise[t])  # (M, A) each
         if include_mean and common_noise and t > 0:
             a = mean  # the mean policy continues every candidate, so they differ by a_0 alone
         else:
@@ -147,15 +160,7 @@ def shoot(
             policy_first = a.reshape(B, R * N, -1)[:, 0]  # (B, A) the policy's own action at s_0
             policy_mean = mean.reshape(B, R * N, -1)[:, 0]  # (B, A)
         q = value_fn(s, a)  # (M,)
-        step_noise = None
-        if model_noise is not None:
-            # (B', R, N', D) -> (G, D); R == 1 keeps B' == 1 as one group (one draw for the whole batch)
-            step_noise = (
-                _rows(model_noise[t, :, 0], B, N)
-                if R == 1
-                else _rows(model_noise[t].expand(B, R, Nc, D).reshape(E, Nc, D), E, N)
-            )
-        out = model.step(state, a, step_noise)
+        out = model.step(state, a, step_noise[t])
         steps.append((s, a, out.obs, out.reward, q, out.terminated))
         s, state = out.obs, out.state
 

@@ -21,14 +21,17 @@ def count_plan(stats: dict[str, int], plan: Plan, deterministic: bool) -> int:
     :return: the plan's fallbacks (envs where no candidate was finite and the policy's own action was used)
     """
     stats["calls"] += 1
+    counts = [(~plan.valid).sum(), plan.fallback.sum()]
     if deterministic:
         # How often the planner overrides the policy's own (mean) action, candidate 0 of a deterministic plan.
         stats["deterministic_plans"] += int(plan.best.shape[0])
-        stats["mean_overridden"] += int((plan.best != 0).sum())
-    stats["invalid_candidates"] += int((~plan.valid).sum())
-    fallbacks = int(plan.fallback.sum())
-    stats["fallbacks"] += fallbacks
-    return fallbacks
+        counts.append((plan.best != 0).sum())
+    values = th.stack(counts).tolist()  # one read of the device for all the counters
+    stats["invalid_candidates"] += values[0]
+    stats["fallbacks"] += values[1]
+    if deterministic:
+        stats["mean_overridden"] += values[2]
+    return values[1]
 
 
 def log_plan(
