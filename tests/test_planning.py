@@ -230,3 +230,51 @@ def test_draws_and_consensus_are_checked():
     assert shoot(*args, action_dim=1, draws=np.int64(2)).rollout.obs.shape == (2, 1, 8, 1)  # numpy integers count
     with pytest.raises(ValueError, match="include_mean"):
         shoot(*args, action_dim=1, draws=2, consensus=True)
+
+
+class RecordingLogger:
+    def __init__(self):
+        self.means, self.values = {}, {}
+
+    def record_mean(self, key, value):
+        self.means.setdefault(key, []).append(value)
+
+    def record(self, key, value, exclude=None):
+        self.values[key] = value
+
+
+@pytest.mark.parametrize("nan_candidates", [(), (1, 4), (0, 1, 2, 3, 4)])
+def test_plan_counters_and_logs_match_the_rollout(nan_candidates):
+    from sb3_vsmbrl.vsmbrl.diagnostics import PLAN_STATS, count_plan, log_plan
+
+    gamma, s0 = 0.9, th.tensor([[0.0], [0.6]])
+    plan = shoot(s0, LinearModel(nan_candidates=nan_candidates), fixed_policy, critic, value_sum, 5, 3, gamma, action_dim=1)
+    stats = dict.fromkeys(PLAN_STATS, 0)
+    fallbacks = count_plan(stats, plan, deterministic=True)
+    n_invalid = 2 * len(nan_candidates)
+    assert fallbacks == (2 if len(nan_candidates) == 5 else 0)
+    assert stats == {
+        "calls": 1,
+        "invalid_candidates": n_invalid,
+        "fallbacks": fallbacks,
+        "deterministic_plans": 2,
+        "mean_overridden": int((plan.best != 0).sum()),
+    }
+    logger = RecordingLogger()
+    log_plan(logger, plan, 0.002, gamma, stats, {"val_mse": 0.5})
+    valid = np.array([s for row in plan.scores.tolist() for s in row if np.isfinite(s)])
+    if len(valid):
+        assert logger.means["planner/score_mean"] == [pytest.approx(valid.mean(), rel=1e-5)]
+        assert logger.means["planner/score_std"] == [pytest.approx(valid.std(), rel=1e-5, abs=1e-6)]
+    else:
+        assert "planner/score_mean" not in logger.means and "planner/score_std" not in logger.means
+    gap = (plan.actions - plan.policy_mean).norm(dim=1).mean().item()
+    assert logger.means["planner/action_gap"] == [pytest.approx(gap)]
+    assert logger.means["planner/time_ms"] == [pytest.approx(2.0)]
+    assert {k for k in logger.means if k.startswith("planner/disagree_")} == {
+        "planner/disagree_value_sum_vs_reward_sum",
+        "planner/disagree_value_sum_vs_reward_value",
+        "planner/disagree_reward_sum_vs_reward_value",
+    }
+    assert all(0.0 <= v[0] <= 1.0 for k, v in logger.means.items() if "disagree" in k)
+    assert logger.values["planner/invalid_candidates"] == n_invalid and logger.values["dynamics/val_mse"] == 0.5

@@ -41,24 +41,33 @@ def log_plan(
     scorers' disagreement (averaged over the logging interval), the counters and the on-board model's diagnostics."""
     logger.record("planner/active", 1.0)
     logger.record_mean("planner/time_ms", 1e3 * elapsed)
-    finite = plan.scores[plan.valid]
-    if finite.numel() > 0:
-        logger.record_mean("planner/score_mean", float(finite.mean()))
-        logger.record_mean("planner/score_std", float(finite.std(unbiased=False)))
-    logger.record_mean("planner/action_gap", float((plan.actions - plan.policy_mean).norm(dim=1).mean()))
-    for key, value in scorer_disagreement(plan, gamma).items():
-        logger.record_mean(f"planner/disagree_{key}", value)
+    # Every figure as a tensor first, then one read of the device for all of them.
+    n_valid = plan.valid.sum().to(plan.scores.dtype)
+    score_mean = th.where(plan.valid, plan.scores, 0.0).sum() / n_valid  # over the valid candidates of every env
+    score_std = (th.where(plan.valid, plan.scores - score_mean, 0.0).square().sum() / n_valid).sqrt()
+    figures = {
+        "action_gap": (plan.actions - plan.policy_mean).norm(dim=1).mean(),
+        **{f"disagree_{key}": value for key, value in scorer_disagreement(plan, gamma).items()},
+    }
+    names = ["n_valid", "score_mean", "score_std", *figures]
+    values = dict(zip(names, th.stack([n_valid, score_mean, score_std, *figures.values()]).tolist(), strict=True))
+    if values.pop("n_valid") > 0:
+        logger.record_mean("planner/score_mean", values["score_mean"])
+        logger.record_mean("planner/score_std", values["score_std"])
+    for key in figures:
+        logger.record_mean(f"planner/{key}", values[key])
     for key, value in stats.items():
         logger.record(f"planner/{key}", value)
     for key, value in model_diagnostics.items():
         logger.record(f"dynamics/{key}", value)
 
 
-def scorer_disagreement(plan: Plan, gamma: float) -> dict[str, float]:
-    """Share of envs where two of the built-in scorers would pick different candidates on the same rollouts."""
+def scorer_disagreement(plan: Plan, gamma: float) -> dict[str, th.Tensor]:
+    """Share of envs where two of the built-in scorers would pick different candidates on the same rollouts (0-d
+    tensors, read by the caller)."""
     r = plan.rollout
     args = (r.rewards.permute(1, 2, 0), r.q_values.permute(1, 2, 0), r.alive.permute(1, 2, 0), gamma)
     neg_inf = th.full_like(plan.scores, -th.inf)
     picks = {name: th.where(plan.valid, fn(*args), neg_inf).argmax(dim=1) for name, fn in SCORERS.items()}
     names = list(SCORERS)
-    return {f"{a}_vs_{b}": float((picks[a] != picks[b]).float().mean()) for i, a in enumerate(names) for b in names[i + 1 :]}
+    return {f"{a}_vs_{b}": (picks[a] != picks[b]).float().mean() for i, a in enumerate(names) for b in names[i + 1 :]}

@@ -519,8 +519,11 @@ class VSMBRL(SAC):
     def _store_imagined(self, plan: Plan) -> None:
         """Every live, finite imagined transition of the plan goes to D1."""
         r = plan.rollout
-        ok = r.ok.reshape(-1)  # (H+1 * B * N,)
-        flat = [x.reshape(ok.shape[0], -1)[ok] for x in (r.obs, r.actions, r.next_obs, r.rewards, r.terminated)]
+        ok = r.ok.reshape(-1)  # ((H+1) * B * N,)
+        kept = ok.nonzero().squeeze(1)  # (K,) one read of the device: how many rows D1 gets
+        flat = [
+            x.reshape(ok.shape[0], -1).index_select(0, kept) for x in (r.obs, r.actions, r.next_obs, r.rewards, r.terminated)
+        ]
         self.imagined_buffer.add(flat[0], flat[1], flat[2], flat[3].squeeze(1), flat[4].squeeze(1))
 
     # ------------------------------------------------------------------ learning
