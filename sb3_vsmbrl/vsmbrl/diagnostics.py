@@ -56,10 +56,10 @@ def log_plan(
         logger.record_mean("planner/score_std", values["score_std"])
     for key in figures:
         logger.record_mean(f"planner/{key}", values[key])
-    for key, value in stats.items():
-        logger.record(f"planner/{key}", value)
-    for key, value in model_diagnostics.items():
-        logger.record(f"dynamics/{key}", value)
+    for key, count in stats.items():
+        logger.record(f"planner/{key}", count)
+    for key, figure in model_diagnostics.items():
+        logger.record(f"dynamics/{key}", figure)
 
 
 def scorer_disagreement(plan: Plan, gamma: float) -> dict[str, th.Tensor]:
