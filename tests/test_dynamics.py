@@ -1,3 +1,5 @@
+import copy
+
 import numpy as np
 import pytest
 import torch as th
@@ -49,6 +51,13 @@ def test_ensemble_fits_a_known_system():
     assert not model.ready()
     losses = model.fit_arrays(*linear_system(3000, rng))
     assert model.ready() and np.isfinite(losses["train_loss"]) and np.isfinite(losses["val_loss"])
+    # ready() reads a host flag that load_state_dict keeps in step with the saved n_fits, both ways
+    fresh = EnsembleDynamics(3, 2, never_terminates, n_members=4, n_elites=2, hidden_size=64, n_layers=2)
+    unfitted = copy.deepcopy(fresh.ensemble.state_dict())
+    fresh.ensemble.load_state_dict(model.ensemble.state_dict())
+    assert fresh.ready()
+    fresh.ensemble.load_state_dict(unfitted)
+    assert not fresh.ready() and copy.deepcopy(model).ready()
     s, a, nxt, r = linear_system(500, rng)
     with th.no_grad():
         mean, _ = model.ensemble(th.cat([th.tensor(s), th.tensor(a)], 1).unsqueeze(0).expand(4, -1, -1))

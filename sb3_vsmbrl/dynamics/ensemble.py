@@ -79,6 +79,10 @@ class ProbabilisticEnsemble(nn.Module):
         self.register_buffer("out_std", th.ones(out_dim))
         self.register_buffer("elites", th.arange(n_elites))
         self.register_buffer("n_fits", th.zeros((), dtype=th.long))
+        #: ``n_fits > 0`` kept on the host (set by a fit and by ``load_state_dict``), so that ``ready()``, asked on
+        #: every predict, reads no device tensor
+        self.fitted = False
+        self.register_load_state_dict_post_hook(_note_fitted)
         self._elite_cache: VersionCache[EliteLayers] = VersionCache()
 
     def forward(self, x: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
@@ -175,6 +179,11 @@ class ProbabilisticEnsemble(nn.Module):
         z = noise[:, 1:] if per == 1 else noise[:, 1:].unsqueeze(1).expand(G, per, -1).reshape(M, -1)  # (M, O)
         out = mean + (0.5 * self._bound_logvar(logvar)).exp() * out_std * z  # (M, O)
         return out[:, : self.obs_dim], out[:, self.obs_dim]
+
+
+def _note_fitted(module: ProbabilisticEnsemble, incompatible_keys: Any) -> None:
+    """``load_state_dict`` post-hook of :class:`ProbabilisticEnsemble`: its host copy of ``n_fits > 0``."""
+    module.fitted = bool(module.n_fits > 0)
 
 
 def _scale(x: th.Tensor) -> th.Tensor:
@@ -290,7 +299,7 @@ class EnsembleDynamics(OnboardModel):
         return ModelStep(next_obs, next_obs, reward, terminated)
 
     def ready(self) -> bool:
-        return bool(self.ensemble.n_fits > 0)
+        return self.ensemble.fitted
 
     def diagnostics(self) -> dict[str, float]:
         return dict(self.last_losses)
@@ -365,6 +374,7 @@ class EnsembleDynamics(OnboardModel):
         with th.no_grad():
             model.elites.copy_(th.argsort(mse)[: len(model.elites)])
             model.n_fits += 1
+            model.fitted = True
             val_nll = self._nll(x_hold.unsqueeze(0).expand(E, -1, -1), y_hold.unsqueeze(0).expand(E, -1, -1))
         # Fused Adam writes the weights without moving their version counters: drop the sampling copy explicitly.
         model._elite_cache.invalidate()
