@@ -351,7 +351,7 @@ class EnsembleDynamics(OnboardModel):
                 break
             # Each member sees its own shuffle of its sample.
             perm = members.gather(1, th.argsort(th.rand(E, n_train, device=device), dim=1))  # (E, n_train)
-            losses = []
+            losses: list[th.Tensor] = []  # kept on the device, read once per epoch
             for start in range(0, n_train, self.batch_size):
                 idx = perm[:, start : start + self.batch_size]  # (E, b)
                 loss = self._nll(x_all[idx], y_norm[idx]).sum()
@@ -359,11 +359,11 @@ class EnsembleDynamics(OnboardModel):
                 self.optimizer.zero_grad()
                 loss.backward()
                 self.optimizer.step()
-                losses.append(loss.item())
+                losses.append(loss.detach())
                 updates += 1
                 if updates >= budget:
                     break
-            train_loss, epochs = float(np.mean(losses)) / E, epochs + 1
+            train_loss, epochs = float(np.mean(th.stack(losses).tolist())) / E, epochs + 1
             mse = holdout_mse()
             improved = (best - mse) / best.abs().clamp_min(1e-12) > 0.01
             best = th.where(improved, mse, best)

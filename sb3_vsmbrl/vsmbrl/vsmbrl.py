@@ -634,7 +634,7 @@ class VSMBRL(SAC):
             next_q = th.cat(self.critic_target(data.next_observations, next_actions), dim=1)
             next_q = next_q.min(dim=1, keepdim=True).values - ent_coef * next_log_prob.reshape(-1, 1)
             targets = data.rewards + (1 - data.dones) * self.gamma * next_q  # (n_updates * b, 1)
-        losses = th.zeros(n_updates)
+        losses = th.zeros(n_updates, device=self.device)  # read once, after the last update
         for i in range(n_updates):
             batch = slice(i * batch_size, (i + 1) * batch_size)
             current = self.critic(data.observations[batch], data.actions[batch])
