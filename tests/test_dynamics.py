@@ -1,4 +1,5 @@
 import copy
+import pickle
 
 import numpy as np
 import pytest
@@ -57,7 +58,16 @@ def test_ensemble_fits_a_known_system():
     fresh.ensemble.load_state_dict(model.ensemble.state_dict())
     assert fresh.ready()
     fresh.ensemble.load_state_dict(unfitted)
-    assert not fresh.ready() and copy.deepcopy(model).ready()
+    assert not fresh.ready() and copy.deepcopy(model).ready() and pickle.loads(pickle.dumps(model.ensemble)).fitted
+    # an ensemble pickled before the flag existed gets it, and the hook, from its n_fits
+    state = copy.deepcopy(model.ensemble).__getstate__()
+    state = {**state, "_load_state_dict_post_hooks": type(state["_load_state_dict_post_hooks"])()}
+    del state["fitted"]
+    old = ProbabilisticEnsemble.__new__(ProbabilisticEnsemble)
+    old.__setstate__(state)
+    assert old.fitted
+    old.load_state_dict(unfitted)
+    assert not old.fitted
     s, a, nxt, r = linear_system(500, rng)
     with th.no_grad():
         mean, _ = model.ensemble(th.cat([th.tensor(s), th.tensor(a)], 1).unsqueeze(0).expand(4, -1, -1))

@@ -79,11 +79,17 @@ class ProbabilisticEnsemble(nn.Module):
         self.register_buffer("out_std", th.ones(out_dim))
         self.register_buffer("elites", th.arange(n_elites))
         self.register_buffer("n_fits", th.zeros((), dtype=th.long))
-        #: ``n_fits > 0`` kept on the host (set by a fit and by ``load_state_dict``), so that ``ready()``, asked on
-        #: every predict, reads no device tensor
+        #: ``n_fits > 0`` kept on the host (set by a fit, by ``load_state_dict`` and on unpickling), so that
+        #: ``ready()``, asked on every predict, reads no device tensor; ``n_fits`` is written by those alone
         self.fitted = False
         self.register_load_state_dict_post_hook(_note_fitted)
         self._elite_cache: VersionCache[EliteLayers] = VersionCache()
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        super().__setstate__(state)
+        if "fitted" not in state:  # pickled before the host flag existed
+            self.register_load_state_dict_post_hook(_note_fitted)
+        _note_fitted(self, None)
 
     def forward(self, x: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """(E, M, D) raw inputs -> mean, log-variance, each (E, M, O), in normalised output units."""
