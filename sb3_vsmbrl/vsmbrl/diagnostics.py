@@ -15,23 +15,26 @@ from sb3_vsmbrl.scoring import SCORERS
 PLAN_STATS = ("calls", "invalid_candidates", "fallbacks", "deterministic_plans", "mean_overridden")
 
 
+def _read(tensors: dict[str, th.Tensor]) -> dict[str, Any]:
+    """Named 0-d tensors (of one dtype) -> their Python values, in one read of the device for all of them."""
+    return dict(zip(tensors, th.stack(list(tensors.values())).tolist(), strict=True))
+
+
 def count_plan(stats: dict[str, int], plan: Plan, deterministic: bool) -> int:
     """Add one plan to the counters ``stats``.
 
     :return: the plan's fallbacks (envs where no candidate was finite and the policy's own action was used)
     """
     stats["calls"] += 1
-    counts = [(~plan.valid).sum(), plan.fallback.sum()]
+    counts = {"invalid_candidates": (~plan.valid).sum(), "fallbacks": plan.fallback.sum()}
     if deterministic:
         # How often the planner overrides the policy's own (mean) action, candidate 0 of a deterministic plan.
         stats["deterministic_plans"] += int(plan.best.shape[0])
-        counts.append((plan.best != 0).sum())
-    values = th.stack(counts).tolist()  # one read of the device for all the counters
-    stats["invalid_candidates"] += values[0]
-    stats["fallbacks"] += values[1]
-    if deterministic:
-        stats["mean_overridden"] += values[2]
-    return values[1]
+        counts["mean_overridden"] = (plan.best != 0).sum()
+    values = _read(counts)
+    for key, value in values.items():
+        stats[key] += value
+    return values["fallbacks"]
 
 
 def log_plan(
@@ -41,7 +44,6 @@ def log_plan(
     scorers' disagreement (averaged over the logging interval), the counters and the on-board model's diagnostics."""
     logger.record("planner/active", 1.0)
     logger.record_mean("planner/time_ms", 1e3 * elapsed)
-    # Every figure as a tensor first, then one read of the device for all of them.
     n_valid = plan.valid.sum().to(plan.scores.dtype)
     score_mean = th.where(plan.valid, plan.scores, 0.0).sum() / n_valid  # over the valid candidates of every env
     score_std = (th.where(plan.valid, plan.scores - score_mean, 0.0).square().sum() / n_valid).sqrt()
@@ -49,9 +51,8 @@ def log_plan(
         "action_gap": (plan.actions - plan.policy_mean).norm(dim=1).mean(),
         **{f"disagree_{key}": value for key, value in scorer_disagreement(plan, gamma).items()},
     }
-    names = ["n_valid", "score_mean", "score_std", *figures]
-    values = dict(zip(names, th.stack([n_valid, score_mean, score_std, *figures.values()]).tolist(), strict=True))
-    if values.pop("n_valid") > 0:
+    values = _read({"n_valid": n_valid, "score_mean": score_mean, "score_std": score_std, **figures})
+    if values["n_valid"] > 0:
         logger.record_mean("planner/score_mean", values["score_mean"])
         logger.record_mean("planner/score_std", values["score_std"])
     for key in figures:
