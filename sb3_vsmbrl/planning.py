@@ -86,6 +86,7 @@ def shoot(
     batch_invariant: bool = False,
     draws: int = 1,
     consensus: bool = False,
+    last_step: bool = True,
 ) -> Plan:
     """Shoot ``n_candidates`` trajectories of ``horizon`` steps from each row of ``obs`` and pick the best.
 
@@ -116,6 +117,10 @@ def shoot(
         if it scores higher than candidate 0 under every one of the R draws; the best eligible one is taken, else
         the mean action (any valid candidate where the mean one is invalid). The planner then overrides its policy
         only where every draw of the model's uncertainty agrees that it should
+    :param last_step: step the model at t = H as well, for the reward r_H and the next state s_{H+1} that the
+        reward scorers and the imagined buffer read. False saves that step for a scorer of Q-values alone
+        (value_sum: eq. 6 needs s_0..s_H): the rollout's last transition then holds s_H as its next state, reward 0
+        and no termination
     """
     B, N, H, A = obs.shape[0], n_candidates, horizon, action_dim
     Bn, Nc, R = 1 if batch_invariant else B, 1 if common_noise else N, draws
@@ -160,6 +165,9 @@ def shoot(
             policy_first = a.reshape(B, R * N, -1)[:, 0]  # (B, A) the policy's own action at s_0
             policy_mean = mean.reshape(B, R * N, -1)[:, 0]  # (B, A)
         q = value_fn(s, a)  # (M,)
+        if t == H and not last_step:
+            steps.append((s, a, s, th.zeros_like(q), q, th.zeros_like(q, dtype=th.bool)))
+            break
         out = model.step(state, a, step_noise[t])
         steps.append((s, a, out.obs, out.reward, q, out.terminated))
         s, state = out.obs, out.state

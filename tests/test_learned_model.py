@@ -130,3 +130,23 @@ def test_eval_n_trajectories_widens_deterministic_plans_only(tiny, tmp_path):
     assert wide.n_imagined_updates(1) == model.n_imagined_updates(1)
     with pytest.raises(ValueError, match="eval_n_trajectories"):
         VSMBRL.load(tmp_path / "m", eval_n_trajectories=0)
+
+
+@pytest.mark.parametrize("scoring", ["value_sum", "reward_sum"])
+def test_value_sum_steps_the_model_h_times_outside_training_rollouts(tiny, scoring):
+    """A value_sum plan that feeds no D1 leaves out the model step at t = H; training rollouts and the reward
+    scorers keep it (D1 gets N (H + 1) transitions per plan)."""
+    model = VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, scoring=scoring, **tiny).learn(200)
+    dynamics, calls = model.dynamics_model, []
+    original = dynamics.step
+    dynamics.step = lambda *args: calls.append(1) or original(*args)
+    obs = np.array([[0.1, 0.9, -0.4]], dtype=np.float32)
+    for deterministic in (True, False):
+        calls.clear()
+        model.predict(obs, deterministic=deterministic)
+        assert len(calls) == tiny["horizon"] + (scoring != "value_sum")
+    before = model.imagined_buffer.size()
+    calls.clear()
+    model.learn(1, reset_num_timesteps=False)
+    assert len(calls) == tiny["horizon"] + 1
+    assert model.imagined_buffer.size() - before == tiny["n_trajectories"] * (tiny["horizon"] + 1)

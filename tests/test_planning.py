@@ -110,6 +110,33 @@ def test_nan_candidates_score_minus_inf_and_all_invalid_falls_back():
     assert th.isfinite(plan.actions).all()
 
 
+
+class CountingModel(LinearModel):
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self.steps = 0
+
+    def step(self, state, actions, noise=None):
+        self.steps += 1
+        return super().step(state, actions, noise)
+
+
+@pytest.mark.parametrize("H", [0, 1, 3])
+def test_without_the_last_step_value_sum_scores_the_same_on_h_model_steps(H):
+    """Eq. 6 reads s_0..s_H: the model step at t = H only serves r_H and s_{H+1}. Leaving it out changes no score,
+    and the rollout's last transition is the documented placeholder (s_H, reward 0, not terminated)."""
+    s0, limit = th.tensor([[0.0], [0.6]]), 1.2
+    full_model, short_model = CountingModel(limit=limit), CountingModel(limit=limit)
+    args = (fixed_policy, critic, value_sum, len(CANDIDATES), H, 0.9)
+    full = shoot(s0, full_model, *args, action_dim=1, include_mean=True)
+    short = shoot(s0, short_model, *args, action_dim=1, include_mean=True, last_step=False)
+    assert (full_model.steps, short_model.steps) == (H + 1, H)
+    assert th.equal(full.scores, short.scores) and th.equal(full.best, short.best) and th.equal(full.actions, short.actions)
+    assert th.equal(full.rollout.alive, short.rollout.alive) and th.equal(full.rollout.q_values, short.rollout.q_values)
+    assert th.equal(short.rollout.next_obs[-1], short.rollout.obs[-1])
+    assert (short.rollout.rewards[-1] == 0).all() and not short.rollout.terminated[-1].any()
+    assert th.equal(full.rollout.next_obs[:-1], short.rollout.next_obs[:-1])
+
 @pytest.mark.parametrize("common", [True, False])
 def test_include_mean_makes_candidate_zero_the_mean_policy(common):
     args = (th.zeros(3, 1), LinearModel(), fixed_policy, critic, value_sum, 5, 2, 0.9)

@@ -24,7 +24,7 @@ from sb3_vsmbrl.dynamics.base import OnboardModel, check_kwargs, is_int
 from sb3_vsmbrl.envs.termination import TerminationFn, get_termination_fn, nondefault_kwargs
 from sb3_vsmbrl.optim import fused_adam_supported
 from sb3_vsmbrl.planning import Plan, PolicyFn, ValueFn, shoot
-from sb3_vsmbrl.scoring import Scorer, get_scorer
+from sb3_vsmbrl.scoring import Scorer, get_scorer, value_sum
 from sb3_vsmbrl.vsmbrl.diagnostics import PLAN_STATS, count_plan, log_plan
 from sb3_vsmbrl.vsmbrl.nets import PlannerNets
 from sb3_vsmbrl.vsmbrl.policies import MlpPolicy, PlannerPolicy
@@ -409,7 +409,12 @@ class VSMBRL(SAC):
         return policy_fn, value_fn
 
     def plan(self, obs: th.Tensor, deterministic: bool = False) -> Plan:
-        """Run the planner on (B, S) observations already on ``self.device``; see :func:`sb3_vsmbrl.planning.shoot`."""
+        """Run the planner on (B, S) observations already on ``self.device``; see :func:`sb3_vsmbrl.planning.shoot`.
+
+        Outside a training rollout, a value_sum plan steps the model H times, not H + 1: eq. 6 reads s_0..s_H, and
+        only D1 and the reward scorers need r_H and s_{H+1}, so the rollout's last transition is then a placeholder
+        (``shoot``'s ``last_step``).
+        """
         assert self.dynamics_model is not None
         if deterministic:
             generator = th.Generator(device=self.device)
@@ -438,6 +443,7 @@ class VSMBRL(SAC):
             batch_invariant=deterministic,
             draws=int(self.consensus_draws) if deterministic and self.consensus_draws > 0 else 1,
             consensus=deterministic and self.consensus_draws > 0,
+            last_step=self._collecting or self.scorer is not value_sum,
         )
 
     def _sync_normalization(self) -> None:
