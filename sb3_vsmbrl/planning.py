@@ -92,8 +92,9 @@ def shoot(
 
     Every action is proposed by ``policy_fn`` at the imagined state; the model is stepped H + 1 times so that
     every pair (s_t, a_t), t = 0..H, has its predicted reward (the last step's next state is kept for the
-    imagined buffer only). A candidate with any non-finite number on its live part scores -inf; an env whose
-    candidates are all invalid gets the policy's own first action.
+    imagined buffer only). ``value_fn`` is called once, after the loop, on all (H + 1) M pairs. A candidate with
+    any non-finite number on its live part scores -inf; an env whose candidates are all invalid gets the policy's
+    own first action.
 
     Noise. Candidates differ in the first action a_0, drawn independently per candidate. With ``common_noise``
     (common random numbers), the policy noise of a_1..a_H and the model's draws (its ``noise_dim`` normals per
@@ -164,17 +165,19 @@ def shoot(
         if policy_first is None:
             policy_first = a.reshape(B, R * N, -1)[:, 0]  # (B, A) the policy's own action at s_0
             policy_mean = mean.reshape(B, R * N, -1)[:, 0]  # (B, A)
-        q = value_fn(s, a)  # (M,)
         if t == H and not last_step:
-            steps.append((s, a, s, th.zeros_like(q), q, th.zeros_like(q, dtype=th.bool)))
+            no_reward = th.zeros(s.shape[0], dtype=th.float32, device=s.device)
+            steps.append((s, a, s, no_reward, th.zeros_like(no_reward, dtype=th.bool)))
             break
         out = model.step(state, a, step_noise[t])
-        steps.append((s, a, out.obs, out.reward, q, out.terminated))
+        steps.append((s, a, out.obs, out.reward, out.terminated))
         s, state = out.obs, out.state
 
-    obs_t, act_t, next_t, rew_t, q_t, term_t = (
+    obs_t, act_t, next_t, rew_t, term_t = (
         th.stack(x).reshape(horizon + 1, B, R * N, *x[0].shape[1:]) for x in zip(*steps, strict=True)
     )
+    # No step needs a Q-value to go on, so the critic scores all (H+1) * M pairs at once: one pass over its weights.
+    q_t = value_fn(obs_t.reshape(-1, obs_t.shape[-1]), act_t.reshape(-1, A)).reshape(rew_t.shape)  # (H+1, B, R*N)
     # alive_t[t] = 1 while none of steps 0..t-1 terminated
     alive_t = th.cat([th.ones_like(rew_t[:1]), (~term_t[:-1]).to(rew_t.dtype).cumprod(dim=0)])  # (H+1, B, R*N)
     # Checked once on the stacked rollout rather than inside the loop: fewer, larger ops.

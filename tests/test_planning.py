@@ -110,7 +110,6 @@ def test_nan_candidates_score_minus_inf_and_all_invalid_falls_back():
     assert th.isfinite(plan.actions).all()
 
 
-
 class CountingModel(LinearModel):
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
@@ -136,6 +135,7 @@ def test_without_the_last_step_value_sum_scores_the_same_on_h_model_steps(H):
     assert th.equal(short.rollout.next_obs[-1], short.rollout.obs[-1])
     assert (short.rollout.rewards[-1] == 0).all() and not short.rollout.terminated[-1].any()
     assert th.equal(full.rollout.next_obs[:-1], short.rollout.next_obs[:-1])
+
 
 @pytest.mark.parametrize("common", [True, False])
 def test_include_mean_makes_candidate_zero_the_mean_policy(common):

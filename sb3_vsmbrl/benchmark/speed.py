@@ -79,6 +79,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from sb3_vsmbrl import VSMBRL
 from sb3_vsmbrl.benchmark.learn import load_hyperparams
 from sb3_vsmbrl.optim import fused_adam_supported
+from sb3_vsmbrl.scoring import value_sum
 
 #: The paper's SAC settings, as the packaged YAML gives them (its ``&paper`` anchor, Hopper-v5's entry).
 PAPER: dict[str, Any] = {
@@ -192,15 +193,22 @@ def ensemble_layers(model: VSMBRL) -> tuple[list[Layer], int] | None:
     return [(w.shape[1], w.shape[2], depth == 0) for depth, w in enumerate(weights)], int(weights[0].shape[0])
 
 
-def predict_gemms(model: SAC, rows: int, horizon: int, with_ensemble: bool) -> list[Gemm]:
-    """One plan of ``rows`` = B N rows over H + 1 steps: actor, stacked critics and one ensemble member per row."""
+def predict_gemms(model: SAC, rows: int, horizon: int, with_ensemble: bool, rollout: bool = True) -> list[Gemm]:
+    """One plan of ``rows`` = B N rows: the actor at each of the H + 1 steps, the stacked critics once on all
+    (H + 1) rows, one ensemble member per row at each model step.
+
+    :param rollout: a training rollout's plan, which steps the model H + 1 times for D1; False: a plan outside one
+        (evaluation, deployment), which with value_sum steps it H times (:func:`sb3_vsmbrl.planning.shoot`'s
+        ``last_step``)
+    """
     actor, (q, C) = actor_layers(model, fused_heads=True), critic_layers(model)
-    step = mlp_gemms(rows, actor) + mlp_gemms(rows, q, g=C)
+    out = mlp_gemms(rows, actor) * (horizon + 1) + mlp_gemms(rows * (horizon + 1), q, g=C)
     if with_ensemble:
         layers = ensemble_layers(model)  # type: ignore[arg-type]
         assert layers is not None
-        step += mlp_gemms(rows, layers[0])
-    return step * (horizon + 1)
+        model_steps = horizon + 1 if rollout or getattr(model, "scorer", None) is not value_sum else horizon
+        out += mlp_gemms(rows, layers[0]) * model_steps
+    return out
 
 
 def fit_gemms(model: VSMBRL, fit: dict[str, float]) -> list[Gemm]:
@@ -597,7 +605,7 @@ def latency_floor(model: VSMBRL, ns: Sequence[int], horizon: int) -> list[dict[s
     """The floor of one plan on one env per N (its matmuls timed alone, fp32 and bf16) and its FLOPs."""
     rows = []
     for n in ns:
-        gemms = predict_gemms(model, n, horizon, with_ensemble=ensemble_layers(model) is not None)
+        gemms = predict_gemms(model, n, horizon, with_ensemble=ensemble_layers(model) is not None, rollout=False)
         row = {"N": n, "H": horizon, "flops": float(gemm_flops(gemms))}
         for dtype in (th.float32, th.bfloat16):
             times = gemm_ms(gemms, dtype)
