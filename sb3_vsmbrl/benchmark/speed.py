@@ -19,8 +19,9 @@ network of layers (i_l, o_l) costs ``F = 2 b sum_l i_l o_l`` forward and up to `
   with input gradients (actor loss, whose gradient reaches the actor through the action).
 - the n imagined critic updates (:meth:`VSMBRL._train_critic_imagined`): actor and C target Q forwards on n * b rows
   (all targets at once), then n times C Q forwards + backwards on b rows.
-- predict (B envs, N candidates, H steps, M = B N rows): H + 1 times the actor (its two heads as one matmul), the C
-  critics (one batched matmul per layer) and one ensemble member per row, forward, on M rows; with the exact simulator
+- predict (B envs, N candidates, H steps, M = B N rows): H + 1 times the actor (its two heads as one matmul) and one
+  ensemble member per row, forward, on M rows, and the C critics once on the (H + 1) M pairs (one batched matmul per
+  layer); outside a training rollout a value_sum plan steps the model H times, not H + 1. With the exact simulator
   the model's part is M (H + 1) physics steps instead.
 - the ensemble refit (E members, one batched matmul per layer): each gradient step a forward + backward of every
   member on its minibatch, and ``epochs + 3`` forwards on the held-out rows (early stopping, the elite choice, the
