@@ -31,12 +31,14 @@ ValueFn = Callable[[th.Tensor, th.Tensor], th.Tensor]
 
 class Rollout(NamedTuple):
     """N imagined trajectories per env, time-major. With R > 1 draws every field has R * N columns where N is written
-    below: draw r of candidate n at column r * N + n."""
+    below: draw r of candidate n at column r * N + n. From ``shoot(..., last_step=False)`` (VSMBRL's value_sum plans
+    outside training rollouts) the transition at t = H is a placeholder, not a model prediction: keep it out of any
+    buffer."""
 
     obs: th.Tensor  # (H+1, B, N, S) s_t
     actions: th.Tensor  # (H+1, B, N, A) a_t ~ pi(. | s_t)
-    next_obs: th.Tensor  # (H+1, B, N, S) s_{t+1}
-    rewards: th.Tensor  # (H+1, B, N) r(s_t, a_t); 0 where not ``ok``
+    next_obs: th.Tensor  # (H+1, B, N, S) s_{t+1} (at t = H, s_H itself when ``shoot`` ran with ``last_step=False``)
+    rewards: th.Tensor  # (H+1, B, N) r(s_t, a_t); 0 where not ``ok`` (and at t = H with ``last_step=False``)
     q_values: th.Tensor  # (H+1, B, N) Q(s_t, a_t); 0 where not ``ok``
     terminated: th.Tensor  # (H+1, B, N) bool, the model says s_{t+1} is terminal
     alive: th.Tensor  # (H+1, B, N) 1 while no termination happened before step t
@@ -92,9 +94,9 @@ def shoot(
 
     Every action is proposed by ``policy_fn`` at the imagined state; the model is stepped H + 1 times so that
     every pair (s_t, a_t), t = 0..H, has its predicted reward (the last step's next state is kept for the
-    imagined buffer only). ``value_fn`` is called once, after the loop, on all (H + 1) M pairs. A candidate with
-    any non-finite number on its live part scores -inf; an env whose candidates are all invalid gets the policy's
-    own first action.
+    imagined buffer only), H times with ``last_step=False``. ``value_fn`` is called once, after the loop, on all
+    (H + 1) M pairs. A candidate with any non-finite number on its live part scores -inf; an env whose candidates
+    are all invalid gets the policy's own first action.
 
     Noise. Candidates differ in the first action a_0, drawn independently per candidate. With ``common_noise``
     (common random numbers), the policy noise of a_1..a_H and the model's draws (its ``noise_dim`` normals per

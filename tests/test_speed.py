@@ -78,11 +78,8 @@ def test_flop_model_counts_what_torch_runs(tiny):
     # A training rollout's plan steps the model once more (the transitions D1 gets from s_H).
     rollout = speed.gemm_flops(speed.predict_gemms(model, model.n_trajectories, model.horizon, True))
     assert rollout - plan == speed.gemm_flops(speed.mlp_gemms(model.n_trajectories, speed.ensemble_layers(model)[0]))
-    model._collecting = True
-    try:
-        assert _flops(lambda: model.predict(obs, deterministic=False)) == rollout
-    finally:
-        model._collecting = False
+    assert _flops(lambda: speed.rollout_predict(model, obs)) == rollout
+    assert not model._collecting
     assert model.dynamics_model is not None
     fit = _flops(lambda: model.dynamics_model.fit(model.replay_buffer))  # type: ignore[union-attr]
     assert fit == speed.gemm_flops(speed.fit_gemms(model, model.dynamics_model.last_losses))  # type: ignore[attr-defined]

@@ -22,7 +22,7 @@ network of layers (i_l, o_l) costs ``F = 2 b sum_l i_l o_l`` forward and up to `
 - predict (B envs, N candidates, H steps, M = B N rows): H + 1 times the actor (its two heads as one matmul) and one
   ensemble member per row, forward, on M rows, and the C critics once on the (H + 1) M pairs (one batched matmul per
   layer); outside a training rollout a value_sum plan steps the model H times, not H + 1. With the exact simulator
-  the model's part is M (H + 1) physics steps instead.
+  the model's part is M (H + 1) physics steps instead (M H outside a training rollout, with value_sum).
 - the ensemble refit (E members, one batched matmul per layer): each gradient step a forward + backward of every
   member on its minibatch, and ``epochs + 3`` forwards on the held-out rows (early stopping, the elite choice, the
   validation loss).
@@ -361,12 +361,25 @@ def matmul_in_situ_ms(fn: Callable[[], Any], repeats: int) -> float:
     return 1e3 * timer.seconds / repeats
 
 
+def rollout_predict(model: SAC, obs: np.ndarray) -> Any:
+    """``predict`` as a training rollout calls it: for VSMBRL the plan of H + 1 model steps whose transitions go to
+    D1 and whose figures go to the logger (a plain ``predict`` outside ``learn`` leaves out the last model step with
+    value_sum)."""
+    if not isinstance(model, VSMBRL):
+        return model.predict(obs, deterministic=False)
+    model._collecting = True
+    try:
+        return model.predict(obs, deterministic=False)
+    finally:
+        model._collecting = False
+
+
 def in_situ(model: SAC, repeats: int = 5) -> dict[str, float]:
     """:func:`matmul_in_situ_ms` of each part of :func:`breakdown` that has matmuls, per env step."""
     obs = np.asarray(model._last_obs)
     out = {
         "sac_update": matmul_in_situ_ms(lambda: SAC.train(model, 1, model.batch_size), repeats),
-        "predict": matmul_in_situ_ms(lambda: model.predict(obs, deterministic=False), repeats),
+        "predict": matmul_in_situ_ms(lambda: rollout_predict(model, obs), repeats),
     }
     if isinstance(model, VSMBRL):
         per_step, batch = model.n_imagined_updates(1), model.imagined_batch_size or model.batch_size
