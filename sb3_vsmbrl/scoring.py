@@ -42,6 +42,12 @@ def reward_value(rewards: th.Tensor, q_values: th.Tensor, alive: th.Tensor, gamm
 SCORERS: dict[str, Scorer] = {"value_sum": value_sum, "reward_sum": reward_sum, "reward_value": reward_value}
 
 
+def reads_rewards(scorer: Scorer) -> bool:
+    """Whether ``scorer`` may read the rewards, r_H included: all but value_sum (eq. 6 reads Q-values alone), so a
+    plan for value_sum needs no model step at t = H (:func:`sb3_vsmbrl.planning.shoot`'s ``last_step``)."""
+    return scorer is not value_sum
+
+
 def get_scorer(scoring: str | Scorer) -> Scorer:
     """Resolve ``scoring`` (a name from :data:`SCORERS` or a callable) and check a callable's signature.
 

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_vsmbrl.scoring import SCORERS, get_scorer, reward_sum, reward_value, value_sum
+from sb3_vsmbrl.scoring import SCORERS, get_scorer, reads_rewards, reward_sum, reward_value, value_sum
 
 
 def chain(H: int, gamma: float, seed: int = 0):
@@ -71,3 +71,9 @@ def test_get_scorer_errors():
         return (alive * q_values).amax(-1)
 
     assert get_scorer(user) is user
+
+
+def test_only_value_sum_leaves_the_rewards_unread():
+    assert not reads_rewards(value_sum)
+    assert reads_rewards(reward_sum) and reads_rewards(reward_value)
+    assert reads_rewards(lambda rewards, q_values, alive, gamma: q_values.sum(-1))  # a user callable: assume it does

@@ -80,7 +80,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from sb3_vsmbrl import VSMBRL
 from sb3_vsmbrl.benchmark.learn import load_hyperparams
 from sb3_vsmbrl.optim import fused_adam_supported
-from sb3_vsmbrl.scoring import value_sum
+from sb3_vsmbrl.scoring import reads_rewards
 
 #: The paper's SAC settings, as the packaged YAML gives them (its ``&paper`` anchor, Hopper-v5's entry).
 PAPER: dict[str, Any] = {
@@ -205,9 +205,10 @@ def predict_gemms(model: SAC, rows: int, horizon: int, with_ensemble: bool, roll
     actor, (q, C) = actor_layers(model, fused_heads=True), critic_layers(model)
     out = mlp_gemms(rows, actor) * (horizon + 1) + mlp_gemms(rows * (horizon + 1), q, g=C)
     if with_ensemble:
-        layers = ensemble_layers(model)  # type: ignore[arg-type]
+        assert isinstance(model, VSMBRL)
+        layers = ensemble_layers(model)
         assert layers is not None
-        model_steps = horizon + 1 if rollout or getattr(model, "scorer", None) is not value_sum else horizon
+        model_steps = horizon + 1 if rollout or reads_rewards(model.scorer) else horizon
         out += mlp_gemms(rows, layers[0]) * model_steps
     return out
 

@@ -24,7 +24,7 @@ from sb3_vsmbrl.dynamics.base import OnboardModel, check_kwargs, is_int
 from sb3_vsmbrl.envs.termination import TerminationFn, get_termination_fn, nondefault_kwargs
 from sb3_vsmbrl.optim import fused_adam_supported
 from sb3_vsmbrl.planning import Plan, PolicyFn, ValueFn, shoot
-from sb3_vsmbrl.scoring import Scorer, get_scorer, value_sum
+from sb3_vsmbrl.scoring import Scorer, get_scorer, reads_rewards
 from sb3_vsmbrl.vsmbrl.diagnostics import PLAN_STATS, count_plan, log_plan
 from sb3_vsmbrl.vsmbrl.nets import PlannerNets
 from sb3_vsmbrl.vsmbrl.policies import MlpPolicy, PlannerPolicy
@@ -443,7 +443,7 @@ class VSMBRL(SAC):
             batch_invariant=deterministic,
             draws=int(self.consensus_draws) if deterministic and self.consensus_draws > 0 else 1,
             consensus=deterministic and self.consensus_draws > 0,
-            last_step=self._collecting or self.scorer is not value_sum,
+            last_step=self._collecting or reads_rewards(self.scorer),
         )
 
     def _sync_normalization(self) -> None:
