@@ -23,8 +23,9 @@ from sb3_vsmbrl.dynamics.base import OnboardModel, is_int
 from sb3_vsmbrl.scoring import Scorer
 
 # (M, S) observations, (M, A) standard normal noise -> ((M, A) sampled actions, (M, A) mean actions), both in
-# [-1, 1]. The planner draws the noise, so that it decides which candidates share it.
-PolicyFn = Callable[[th.Tensor, th.Tensor], tuple[th.Tensor, th.Tensor]]
+# [-1, 1]. The planner draws the noise, so that it decides which candidates share it. Noise None: only the mean
+# action is read, so the sampled one need not be computed (return the mean in its place).
+PolicyFn = Callable[[th.Tensor, th.Tensor | None], tuple[th.Tensor, th.Tensor]]
 # (M, S), (M, A) -> (M,) state-action values
 ValueFn = Callable[[th.Tensor, th.Tensor], th.Tensor]
 
@@ -159,9 +160,10 @@ def shoot(
     steps: list[tuple[th.Tensor, ...]] = []
     policy_first = policy_mean = None
     for t in range(H + 1):
-        sampled, mean = policy_fn(s, policy_noise[t])  # (M, A) each
-        if include_mean and common_noise and t > 0:
-            a = mean  # the mean policy continues every candidate, so they differ by a_0 alone
+        mean_only = include_mean and common_noise and t > 0  # the mean policy continues every candidate
+        sampled, mean = policy_fn(s, None if mean_only else policy_noise[t])  # (M, A) each
+        if mean_only:
+            a = mean  # so the candidates differ by a_0 alone
         else:
             a = th.where(mean_row, mean, sampled) if include_mean else sampled  # (M, A)
         if policy_first is None:
@@ -182,8 +184,9 @@ def shoot(
     q_t = value_fn(obs_t.reshape(-1, obs_t.shape[-1]), act_t.reshape(-1, A)).reshape(rew_t.shape)  # (H+1, B, R*N)
     # alive_t[t] = 1 while none of steps 0..t-1 terminated
     alive_t = th.cat([th.ones_like(rew_t[:1]), (~term_t[:-1]).to(rew_t.dtype).cumprod(dim=0)])  # (H+1, B, R*N)
-    # Checked once on the stacked rollout rather than inside the loop: fewer, larger ops.
-    finite = th.isfinite(next_t).all(-1) & th.isfinite(act_t).all(-1) & th.isfinite(rew_t) & th.isfinite(q_t)
+    # Checked once on the stacked rollout rather than inside the loop, on one tensor: fewer, larger ops.
+    numbers = th.cat([next_t, act_t, rew_t.unsqueeze(-1), q_t.unsqueeze(-1)], dim=-1)  # (H+1, B, R*N, S + A + 2)
+    finite = th.isfinite(numbers).all(-1)  # (H+1, B, R*N)
     ok_t = (alive_t > 0) & finite  # (H+1, B, R*N)
     # A candidate is invalid if any step of its live part is non-finite; dead steps do not matter.
     valid_draws = (ok_t | (alive_t == 0)).all(dim=0).reshape(B, R, N)  # (B, R, N)

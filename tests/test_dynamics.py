@@ -137,6 +137,26 @@ def test_ts1_uses_the_elites_exactly(groups):
             ens.out_mean.add_(1.0)
 
 
+def test_sampling_follows_replaced_tensors():
+    """Tensors replaced rather than written in place (``load_state_dict(assign=True)``, ``double()``, a new
+    parameter) can carry the old ones' version counts: the cached elite weights must follow them all the same."""
+    th.manual_seed(0)
+    make = lambda: ProbabilisticEnsemble(3, 2, n_members=3, n_elites=2, hidden_size=8, n_layers=2)  # noqa: E731
+    ens, other = make(), make()
+    obs, act = th.randn(6, 3), th.randn(6, 2)
+    noise = th.randn(1, 1 + 4, generator=th.Generator().manual_seed(2))
+    ens.sample(obs, act, noise)  # fills the cache
+    ens.load_state_dict(other.state_dict(), assign=True)
+    assert th.equal(ens.sample(obs, act, noise)[0], other.sample(obs, act, noise)[0])
+    ens.double()
+    delta, _ = ens.sample(obs.double(), act.double(), noise.double())
+    expected = _replayed_sample(ens, obs.double(), act.double(), noise.double())
+    assert delta.dtype == th.float64 and th.allclose(delta, expected[:, :3])
+    ens.float()
+    ens.out_std = th.full((4,), 2.0)  # a buffer replaced by assignment
+    assert th.allclose(ens.sample(obs, act, noise)[0], _replayed_sample(ens, obs, act, noise)[:, :3], atol=1e-5)
+
+
 def test_sampling_follows_every_refit():
     """The optimizer (fused Adam where torch has it) must not leave the cached elite weights stale."""
     rng = np.random.default_rng(3)

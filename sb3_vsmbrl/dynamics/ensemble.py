@@ -84,12 +84,25 @@ class ProbabilisticEnsemble(nn.Module):
         self.fitted = False
         self.register_load_state_dict_post_hook(_note_fitted)
         self._elite_cache: VersionCache[EliteLayers] = VersionCache()
+        #: the tensors the elite cache depends on, gathered on first use (the module lookups cost more than a
+        #: plan step's version check) and again after whatever can replace them: ``to()`` and the like
+        #: (``_apply``), ``load_state_dict`` (``assign=True``), unpickling and deep copies
+        self._cache_inputs: tuple[th.Tensor, ...] | None = None
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         super().__setstate__(state)
         if "fitted" not in state:  # pickled before the host flag existed
             self.register_load_state_dict_post_hook(_note_fitted)
-        _note_fitted(self, None)
+        _note_fitted(self, None)  # (also forgets the elite cache's inputs)
+
+    def _apply(self, fn: Any, recurse: bool = True) -> ProbabilisticEnsemble:
+        self._cache_inputs = None
+        return super()._apply(fn, recurse)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if name != "_cache_inputs":  # a replaced parameter or buffer of this module
+            self.__dict__["_cache_inputs"] = None
+        super().__setattr__(name, value)
 
     def forward(self, x: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """(E, M, D) raw inputs -> mean, log-variance, each (E, M, O), in normalised output units."""
@@ -105,10 +118,15 @@ class ProbabilisticEnsemble(nn.Module):
         every in-place write (optimizer steps, ``load_state_dict``, the normalisers and the elite choice of a fit),
         so the copy is rebuilt exactly when something it depends on changed.
         """
-        layers = (*self.hidden, self.head)
-        norms = (self.elites, self.in_mean, self.in_std, self.out_mean, self.out_std)
+        if self._cache_inputs is None:  # new tensors may carry the old ones' version counts: build anew
+            self._elite_cache.invalidate()
+            self._cache_inputs = (
+                *(self.elites, self.in_mean, self.in_std, self.out_mean, self.out_std),
+                *(p for layer in (*self.hidden, self.head) for p in (layer.weight, layer.bias)),
+            )
 
         def build() -> EliteLayers:
+            layers = (*self.hidden, self.head)
             copies = [(layer.weight[self.elites].clone(), layer.bias[self.elites].clone()) for layer in layers]
             # x_norm @ W + b = x @ (W / std[:, None]) + (b - (mean / std) @ W)
             w0, b0 = copies[0]
@@ -121,7 +139,7 @@ class ProbabilisticEnsemble(nn.Module):
             per_elite = [[(weight[k], bias[k]) for weight, bias in copies] for k in range(len(self.elites))]
             return copies, per_elite, self.out_std.clone()
 
-        return self._elite_cache.get((*norms, *(p for layer in layers for p in (layer.weight, layer.bias))), build)
+        return self._elite_cache.get(self._cache_inputs, build)
 
     def _bound_logvar(self, logvar: th.Tensor) -> th.Tensor:
         logvar = self.max_logvar - F.softplus(self.max_logvar - logvar)
@@ -188,8 +206,10 @@ class ProbabilisticEnsemble(nn.Module):
 
 
 def _note_fitted(module: ProbabilisticEnsemble, incompatible_keys: Any) -> None:
-    """``load_state_dict`` post-hook of :class:`ProbabilisticEnsemble`: its host copy of ``n_fits > 0``."""
+    """``load_state_dict`` post-hook of :class:`ProbabilisticEnsemble`: its host copy of ``n_fits > 0``, and the elite
+    cache's inputs gathered again (``assign=True`` replaces the tensors)."""
     module.fitted = bool(module.n_fits > 0)
+    module._cache_inputs = None
 
 
 def _scale(x: th.Tensor) -> th.Tensor:

@@ -8,6 +8,7 @@ checks each against the real env on real rollouts.
 
 from __future__ import annotations
 
+import math
 import warnings
 from collections.abc import Callable
 from typing import Any
@@ -25,19 +26,39 @@ def never_terminates(obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor) ->
     return th.zeros(next_obs.shape[0], dtype=th.bool, device=next_obs.device)
 
 
+class _Inside:
+    """(M, S) -> (M,) bool: every column strictly inside its bounds, ``low < x < high``, as one comparison per bound
+    (NaN is never inside). The bounds are made once per device and dtype, so a call is five operators."""
+
+    def __init__(self, low: list[float], high: list[float]) -> None:
+        self.low, self.high = low, high
+        self._tensors: dict[tuple[th.device, th.dtype], tuple[th.Tensor, th.Tensor]] = {}
+
+    def __call__(self, x: th.Tensor) -> th.Tensor:
+        bounds = self._tensors.get((x.device, x.dtype))
+        if bounds is None:
+            bounds = tuple(th.tensor(b, dtype=x.dtype, device=x.device) for b in (self.low, self.high))  # (S,) each
+            self._tensors[(x.device, x.dtype)] = bounds  # type: ignore[assignment]
+        return ((x > bounds[0]) & (x < bounds[1])).all(dim=1)
+
+
+# Hopper-v5: [z, angle, 3 joints, 6 velocities]; Walker2d-v5: [z, angle]
+_HOPPER_HEALTHY = _Inside([0.7, -0.2] + [-100.0] * 9, [math.inf, 0.2] + [100.0] * 9)
+_WALKER2D_HEALTHY = _Inside([0.8, -1.0], [2.0, 1.0])
+
+
 def hopper_v5(obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
     """Hopper-v5: obs = [z, angle, 3 joints, 6 clipped velocities]; healthy iff 0.7 < z, |angle| < 0.2 and
-    every entry of obs[1:] is inside (-100, 100). The env checks unclipped velocities; the observation
-    clips them to ±10, so that part of the check can never fire on observations (it does not in practice
-    either: a velocity of 100 is far outside what the hopper reaches)."""
-    rest = next_obs[:, 1:].abs()  # (M, S-1): |angle| first
-    return ~((next_obs[:, 0] > 0.7) & (rest[:, 0] < 0.2) & (rest < 100).all(dim=1))  # NaN anywhere terminates
+    every entry of obs[1:] is inside (-100, 100), as the env checks ``0.7 < z < inf`` (so an infinite or NaN
+    entry anywhere terminates). The env checks unclipped velocities; the observation clips them to ±10, so that
+    part of the check can never fire on observations (it does not in practice either: a velocity of 100 is far
+    outside what the hopper reaches)."""
+    return ~_HOPPER_HEALTHY(next_obs)
 
 
 def walker2d_v5(obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
     """Walker2d-v5: obs = [z, angle, ...]; healthy iff 0.8 < z < 2.0 and -1 < angle < 1."""
-    z, angle = next_obs[:, 0], next_obs[:, 1]
-    return ~((z > 0.8) & (z < 2.0) & (angle > -1.0) & (angle < 1.0))
+    return ~_WALKER2D_HEALTHY(next_obs[:, :2])
 
 
 def ant_v5(obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor) -> th.Tensor:

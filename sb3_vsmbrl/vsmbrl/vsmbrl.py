@@ -392,15 +392,19 @@ class VSMBRL(SAC):
     def _planner_fns(self) -> tuple[PolicyFn, ValueFn]:
         """The planner's policy and value functions, resolved once per :meth:`plan` call (not per horizon step).
 
-        ``policy_fn``: (M, S), (M, A) standard normal noise -> sampled and mean squashed-Gaussian actions (M, A);
+        ``policy_fn``: (M, S), (M, A) standard normal noise -> sampled and mean squashed-Gaussian actions (M, A)
+        (noise None: the mean twice);
         ``value_fn``: (M, S), (M, A) -> (M,) the twin critics reduced by ``q_reduction``.
         """
         actor_fn, critics_fn = self._nets()
         use_min = self.q_reduction == "min"
 
-        def policy_fn(obs: th.Tensor, noise: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        def policy_fn(obs: th.Tensor, noise: th.Tensor | None) -> tuple[th.Tensor, th.Tensor]:
             mean, log_std = actor_fn(obs)
-            return th.tanh(mean + log_std.exp() * noise), th.tanh(mean)
+            mean_action = th.tanh(mean)
+            if noise is None:  # only the mean is read
+                return mean_action, mean_action
+            return th.tanh(mean + log_std.exp() * noise), mean_action
 
         def value_fn(obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
             q = critics_fn(obs, actions)  # (n_critics, M)
