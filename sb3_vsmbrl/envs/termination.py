@@ -37,8 +37,8 @@ class _Inside:
     def __call__(self, x: th.Tensor) -> th.Tensor:
         bounds = self._tensors.get((x.device, x.dtype))
         if bounds is None:
-            bounds = tuple(th.tensor(b, dtype=x.dtype, device=x.device) for b in (self.low, self.high))  # (S,) each
-            self._tensors[(x.device, x.dtype)] = bounds  # type: ignore[assignment]
+            low, high = (th.tensor(b, dtype=x.dtype, device=x.device) for b in (self.low, self.high))  # (S,) each
+            bounds = self._tensors[(x.device, x.dtype)] = (low, high)
         return ((x > bounds[0]) & (x < bounds[1])).all(dim=1)
 
 
