@@ -44,6 +44,8 @@ class Rollout(NamedTuple):
     terminated: th.Tensor  # (H+1, B, N) bool, the model says s_{t+1} is terminal
     alive: th.Tensor  # (H+1, B, N) 1 while no termination happened before step t
     ok: th.Tensor  # (H+1, B, N) bool, alive and every number of the step is finite
+    #: False when ``shoot`` ran with ``last_step=False``: the transition at t = H is then a placeholder
+    last_step: bool = True
 
 
 class Plan(NamedTuple):
@@ -210,5 +212,5 @@ def shoot(
     chosen = act_t[0, :, :N].gather(1, best.view(B, 1, 1).expand(B, 1, A)).squeeze(1)  # (B, A)
     assert policy_first is not None and policy_mean is not None
     actions = th.where(fallback.unsqueeze(1), policy_first, chosen)
-    rollout = Rollout(obs_t, act_t, next_t, rewards, q_values, term_t, alive_t, ok_t)
+    rollout = Rollout(obs_t, act_t, next_t, rewards, q_values, term_t, alive_t, ok_t, last_step)
     return Plan(actions, best, scores, valid, fallback, policy_mean, rollout)

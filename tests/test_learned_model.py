@@ -95,6 +95,24 @@ def test_training_diagnostics_report_what_explains_a_run(tiny):
     assert d["deterministic_plans"] == 2 and 0 <= d["mean_overridden"] <= 2
 
 
+def test_a_plan_without_its_last_model_step_never_reaches_d1(tiny):
+    """Outside a training rollout a value_sum plan leaves out the model step at t = H: its rollout says so, and D1
+    refuses it rather than store the placeholder transition."""
+    model = VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, **tiny).learn(200)
+    obs = th.tensor([[0.1, 0.9, -0.4]])
+    plan = model.plan(obs)
+    assert not plan.rollout.last_step
+    size = model.imagined_buffer.size()
+    with pytest.raises(ValueError, match="placeholder"):
+        model._store_imagined(plan)
+    assert model.imagined_buffer.size() == size
+    model._collecting = True
+    try:
+        assert model.plan(obs).rollout.last_step  # a training rollout's plan keeps the step
+    finally:
+        model._collecting = False
+
+
 def test_consensus_draws_change_deterministic_plans_only_and_load_switches_them_on(tiny, tmp_path):
     model = VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, **tiny).learn(200)
     model.save(tmp_path / "m")

@@ -135,6 +135,7 @@ def test_without_the_last_step_value_sum_scores_the_same_on_h_model_steps(H):
     assert th.equal(short.rollout.next_obs[-1], short.rollout.obs[-1])
     assert (short.rollout.rewards[-1] == 0).all() and not short.rollout.terminated[-1].any()
     assert th.equal(full.rollout.next_obs[:-1], short.rollout.next_obs[:-1])
+    assert full.rollout.last_step and not short.rollout.last_step  # the flag that keeps the placeholder out of D1
 
 
 @pytest.mark.parametrize("common", [True, False])

@@ -529,6 +529,8 @@ class VSMBRL(SAC):
     def _store_imagined(self, plan: Plan) -> None:
         """Every live, finite imagined transition of the plan goes to D1."""
         r = plan.rollout
+        if not r.last_step:
+            raise ValueError("plan: its rollout's last transition is a placeholder (shoot(..., last_step=False)), not for D1")
         ok = r.ok.reshape(-1)  # ((H+1) * B * N,)
         kept = ok.nonzero().squeeze(1)  # (K,) one read of the device: how many rows D1 gets
         flat = [
