@@ -69,6 +69,9 @@ def test_optimize_memory_usage_gives_the_model_true_pairs(tiny):
 def test_env_kwargs_the_termination_does_not_model_warn():
     with pytest.warns(UserWarning, match="healthy_z_range"):
         VSMBRL("MlpPolicy", gym.make("Hopper-v5", healthy_z_range=(0.5, 2.0)), policy_kwargs=dict(net_arch=[8]))
+    # An observation layout the built-in function cannot read is an error at construction, not at the first plan.
+    with pytest.warns(UserWarning, match="exclude_current_positions"), pytest.raises(ValueError, match="termination_fn"):
+        VSMBRL("MlpPolicy", gym.make("Hopper-v5", exclude_current_positions_from_observation=False))
     import warnings
 
     with warnings.catch_warnings():

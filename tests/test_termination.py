@@ -1,11 +1,13 @@
 """Each termination function against the real v5 env's `terminated` on real rollouts."""
 
+import math
+
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
 
-from sb3_vsmbrl.envs.termination import get_termination_fn, never_terminates
+from sb3_vsmbrl.envs.termination import get_termination_fn, hopper_v5, never_terminates
 
 ENV_IDS = ["Hopper-v5", "Walker2d-v5", "Ant-v5", "Humanoid-v5", "InvertedPendulum-v5", "InvertedDoublePendulum-v5"]
 
@@ -88,3 +90,14 @@ def test_unknown_env_warns_and_sparse_ids_map_to_their_base():
     # The sparse ids are the registered ones (sb3_vsmbrl.envs.SPARSE_BASE_IDS), not any name with the prefix.
     with pytest.warns(UserWarning, match="termination_fn"):
         assert get_termination_fn("SparseWalker2d-v5") is never_terminates
+
+
+def test_hopper_bounds_as_the_env_checks_them():
+    healthy = th.tensor([[1.2, 0.05] + [0.5] * 9])
+    assert not hopper_v5(healthy, None, healthy).item()
+    for column, value in ((0, 0.7), (0, math.inf), (1, 0.2), (1, -0.2), (4, 100.0), (7, math.nan)):
+        bad = healthy.clone()
+        bad[0, column] = value
+        assert hopper_v5(bad, None, bad).item(), (column, value)  # strict bounds; inf and NaN are outside
+    with pytest.raises(ValueError, match="termination_fn"):  # another observation layout: say so, do not misread it
+        hopper_v5(None, None, th.zeros(3, 12))

@@ -30,11 +30,16 @@ class _Inside:
     """(M, S) -> (M,) bool: every column strictly inside its bounds, ``low < x < high``, as one comparison per bound
     (NaN is never inside). The bounds are made once per device and dtype, so a call is five operators."""
 
-    def __init__(self, low: list[float], high: list[float]) -> None:
-        self.low, self.high = low, high
+    def __init__(self, env_id: str, low: list[float], high: list[float]) -> None:
+        self.env_id, self.low, self.high = env_id, low, high
         self._tensors: dict[tuple[th.device, th.dtype], tuple[th.Tensor, th.Tensor]] = {}
 
     def __call__(self, x: th.Tensor) -> th.Tensor:
+        if x.shape[-1] != len(self.low):
+            raise ValueError(
+                f"next_obs: the {self.env_id} termination function reads {len(self.low)} columns of the default v5 "
+                f"observation, got {x.shape[-1]}: pass termination_fn= for this observation layout"
+            )
         bounds = self._tensors.get((x.device, x.dtype))
         if bounds is None:
             low, high = (th.tensor(b, dtype=x.dtype, device=x.device) for b in (self.low, self.high))  # (S,) each
@@ -43,8 +48,8 @@ class _Inside:
 
 
 # Hopper-v5: [z, angle, 3 joints, 6 velocities]; Walker2d-v5: [z, angle]
-_HOPPER_HEALTHY = _Inside([0.7, -0.2] + [-100.0] * 9, [math.inf, 0.2] + [100.0] * 9)
-_WALKER2D_HEALTHY = _Inside([0.8, -1.0], [2.0, 1.0])
+_HOPPER_HEALTHY = _Inside("Hopper-v5", [0.7, -0.2] + [-100.0] * 9, [math.inf, 0.2] + [100.0] * 9)
+_WALKER2D_HEALTHY = _Inside("Walker2d-v5", [0.8, -1.0], [2.0, 1.0])
 
 
 def hopper_v5(obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor) -> th.Tensor:

@@ -378,6 +378,10 @@ class VSMBRL(SAC):
                     "for this env",
                     stacklevel=3,
                 )
+            try:  # a built-in function that cannot read this observation layout says so now, not at the first plan
+                termination(th.zeros(1, obs_dim), th.zeros(1, action_dim), th.zeros(1, obs_dim))
+            except ValueError as error:
+                raise ValueError(f"env: {error}") from None
         return EnsembleDynamics(obs_dim, action_dim, termination, self.device, **self.dynamics_kwargs)
 
     # ------------------------------------------------------------------ acting
