@@ -138,6 +138,7 @@ def run_job(spec: RunSpec, run_dir: str | None = None, threads: int = 1, checkpo
     from sb3_vsmbrl.evaluation import PeriodicEvaluation, episodes, make_eval_env
 
     th.set_num_threads(threads)
+    code = code_fingerprint()  # the code as it is when the run starts (and as this process imported it)
     out = Path(run_dir) if run_dir is not None else None
     rows: list[dict[str, float]] = []
     diagnostics: list[dict[str, float | None]] = []
@@ -199,7 +200,7 @@ def run_job(spec: RunSpec, run_dir: str | None = None, threads: int = 1, checkpo
         "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "host": platform.node(),
         "versions": {"sb3_vsmbrl": sb3_vsmbrl.__version__, "torch": th.__version__, "python": platform.python_version()},
-        "code": code_fingerprint(),
+        "code": code,
     }
     if spec.algo == "vsmbrl":
         done["plan_stats"] = dict(model.plan_stats)

@@ -8,6 +8,7 @@ neither.
 from __future__ import annotations
 
 import csv
+import functools
 import hashlib
 import itertools
 import json
@@ -209,11 +210,14 @@ def is_done(run_dir: Path, spec: RunSpec) -> bool:
     return True
 
 
+@functools.cache
 def code_fingerprint() -> str:
-    """Hash of the package's source and YAML files as imported: which code produced a run.
+    """Hash of the package's source and YAML files: which code produced a run.
 
     It is recorded, not part of :meth:`RunSpec.fingerprint`: a restarted sweep keeps the runs that edited code
-    produced, and the report lists every code hash among the runs it aggregates, so a mix is visible.
+    produced, and the report lists every code hash among the runs it aggregates, so a mix is visible. Computed once
+    per process, at its first call (a run calls it before it trains): a process runs the modules it imported at its
+    start, whatever is edited on disk afterwards.
     """
     import sb3_vsmbrl
     from sb3_vsmbrl.zoo import HYPERPARAMS_DIR
