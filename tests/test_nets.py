@@ -89,3 +89,18 @@ def test_replaced_optimizers_get_fresh_passes(tiny):
     model.critic.optimizer.step()  # a step of the new optimizer must reach the new stacked copies
     with th.inference_mode():
         assert th.allclose(critics_fn(obs, actions), _modules(model)[1](obs, actions), atol=1e-5)
+
+
+def test_the_planners_policy_fn_gives_the_mean_alone_without_noise(tiny):
+    """``policy_fn(obs, None)`` (the mean policy's later steps of a deterministic plan) is the mean action twice, the
+    same numbers as the mean half of a sampled call; with noise it is SAC's squashed Gaussian sample."""
+    model = VSMBRL("MlpPolicy", "Pendulum-v1", **tiny, seed=0)
+    policy_fn, _ = model._planner_fns()
+    obs, noise = th.randn(5, 3), th.randn(5, 1)
+    with th.inference_mode():
+        sampled, mean = policy_fn(obs, noise)
+        mean_only = policy_fn(obs, None)
+        ref_mean, ref_log_std = model.actor.get_action_dist_params(obs)[:2]
+    assert th.equal(mean_only[0], mean) and th.equal(mean_only[1], mean)
+    assert th.allclose(mean, th.tanh(ref_mean), atol=1e-6)
+    assert th.allclose(sampled, th.tanh(ref_mean + ref_log_std.exp() * noise), atol=1e-6)
