@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_vsmbrl.envs.termination import get_termination_fn, hopper_v5, never_terminates
+from sb3_vsmbrl.envs.termination import get_termination_fn, hopper_v5, never_terminates, walker2d_v5
 
 ENV_IDS = ["Hopper-v5", "Walker2d-v5", "Ant-v5", "Humanoid-v5", "InvertedPendulum-v5", "InvertedDoublePendulum-v5"]
 
@@ -99,5 +99,6 @@ def test_hopper_bounds_as_the_env_checks_them():
         bad = healthy.clone()
         bad[0, column] = value
         assert hopper_v5(bad, None, bad).item(), (column, value)  # strict bounds; inf and NaN are outside
-    with pytest.raises(ValueError, match="termination_fn"):  # another observation layout: say so, do not misread it
-        hopper_v5(None, None, th.zeros(3, 12))
+    for fn, width in ((hopper_v5, 12), (walker2d_v5, 18)):  # another observation layout: say so, do not misread it
+        with pytest.raises(ValueError, match="termination_fn"):
+            fn(None, None, th.zeros(3, width))

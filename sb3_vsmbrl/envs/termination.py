@@ -27,29 +27,37 @@ def never_terminates(obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor) ->
 
 
 class _Inside:
-    """(M, S) -> (M,) bool: every column strictly inside its bounds, ``low < x < high``, as one comparison per bound
-    (NaN is never inside). The bounds are made once per device and dtype, so a call is five operators."""
+    """(M, S) -> (M,) bool: each of the first columns strictly inside its bounds, ``low < x < high``, as one
+    comparison per bound (NaN is never inside). The bounds are made once per device and dtype, so a call is five
+    operators (six with a slice).
 
-    def __init__(self, env_id: str, low: list[float], high: list[float]) -> None:
-        self.env_id, self.low, self.high = env_id, low, high
+    :param env_id: the env whose default v5 observation layout the bounds read
+    :param width: S of that layout; another width is a ValueError, not a misread column
+    :param low: lower bounds of the first ``len(low)`` columns
+    :param high: their upper bounds
+    """
+
+    def __init__(self, env_id: str, width: int, low: list[float], high: list[float]) -> None:
+        self.env_id, self.width, self.low, self.high = env_id, width, low, high
         self._tensors: dict[tuple[th.device, th.dtype], tuple[th.Tensor, th.Tensor]] = {}
 
     def __call__(self, x: th.Tensor) -> th.Tensor:
-        if x.shape[-1] != len(self.low):
+        if x.shape[-1] != self.width:
             raise ValueError(
-                f"next_obs: the {self.env_id} termination function reads {len(self.low)} columns of the default v5 "
-                f"observation, got {x.shape[-1]}: pass termination_fn= for this observation layout"
+                f"next_obs: the {self.env_id} termination function reads the default v5 observation of {self.width} "
+                f"columns, got {x.shape[-1]}: pass termination_fn= for this observation layout"
             )
         bounds = self._tensors.get((x.device, x.dtype))
         if bounds is None:
-            low, high = (th.tensor(b, dtype=x.dtype, device=x.device) for b in (self.low, self.high))  # (S,) each
+            low, high = (th.tensor(b, dtype=x.dtype, device=x.device) for b in (self.low, self.high))  # each (len(low),)
             bounds = self._tensors[(x.device, x.dtype)] = (low, high)
-        return ((x > bounds[0]) & (x < bounds[1])).all(dim=1)
+        checked = x if len(self.low) == self.width else x[:, : len(self.low)]
+        return ((checked > bounds[0]) & (checked < bounds[1])).all(dim=1)
 
 
-# Hopper-v5: [z, angle, 3 joints, 6 velocities]; Walker2d-v5: [z, angle]
-_HOPPER_HEALTHY = _Inside("Hopper-v5", [0.7, -0.2] + [-100.0] * 9, [math.inf, 0.2] + [100.0] * 9)
-_WALKER2D_HEALTHY = _Inside("Walker2d-v5", [0.8, -1.0], [2.0, 1.0])
+# Hopper-v5: [z, angle, 3 joints, 6 velocities]; Walker2d-v5: [z, angle, 6 joints, 9 velocities], the first two read
+_HOPPER_HEALTHY = _Inside("Hopper-v5", 11, [0.7, -0.2] + [-100.0] * 9, [math.inf, 0.2] + [100.0] * 9)
+_WALKER2D_HEALTHY = _Inside("Walker2d-v5", 17, [0.8, -1.0], [2.0, 1.0])
 
 
 def hopper_v5(obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
@@ -63,7 +71,7 @@ def hopper_v5(obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor) -> th.Ten
 
 def walker2d_v5(obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
     """Walker2d-v5: obs = [z, angle, ...]; healthy iff 0.8 < z < 2.0 and -1 < angle < 1."""
-    return ~_WALKER2D_HEALTHY(next_obs[:, :2])
+    return ~_WALKER2D_HEALTHY(next_obs)
 
 
 def ant_v5(obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
