@@ -18,11 +18,14 @@ import statistics
 import subprocess
 import sys
 
+# The timing loop is the speed benchmark's own (``speed._predict_ms``: 5 warm-up calls, then the median thread time),
+# which every checkout since 1f88687 has; 25 more warm-up calls come first.
 CHILD = """
-import json, time
-import numpy as np, torch as th
+import json
+import torch as th
 th.set_num_threads(1)
 from sb3_vsmbrl import VSMBRL
+from sb3_vsmbrl.benchmark.speed import _predict_ms
 model = VSMBRL("MlpPolicy", "Hopper-v5", learning_starts=100, model_learning_starts=200, seed=0)
 model.learn(320)
 obs = model.env.reset()
@@ -30,14 +33,9 @@ out = {}
 for n, calls in ((4, 300), (256, 100)):
     model.n_trajectories = n
     for det in (True, False):
-        for _ in range(30):
+        for _ in range(25):
             model.predict(obs, deterministic=det)
-        times = []
-        for _ in range(calls):
-            start = time.thread_time()
-            model.predict(obs, deterministic=det)
-            times.append(time.thread_time() - start)
-        out[f"N={n} {'deterministic' if det else 'stochastic'}"] = 1e3 * float(np.median(times))
+        out[f"N={n} {'deterministic' if det else 'stochastic'}"] = _predict_ms(model, obs, det, calls)[1]
 print(json.dumps(out))
 """
 
