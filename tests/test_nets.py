@@ -104,3 +104,49 @@ def test_the_planners_policy_fn_gives_the_mean_alone_without_noise(tiny):
     assert th.equal(mean_only[0], mean) and th.equal(mean_only[1], mean)
     assert th.allclose(mean, th.tanh(ref_mean), atol=1e-6)
     assert th.allclose(sampled, th.tanh(ref_mean + ref_log_std.exp() * noise), atol=1e-6)
+
+
+def test_fast_nets_follow_parameters_replaced_rather_than_written(tiny):
+    """``load_state_dict(..., assign=True)`` puts new parameter tensors into the same modules; they start with the
+    version counts the old ones may also have, so only their identity says the stacked copies are stale."""
+    model = VSMBRL("MlpPolicy", "Pendulum-v1", **tiny, seed=0)
+    other = VSMBRL("MlpPolicy", "Pendulum-v1", **tiny, seed=1)
+    actor_fn, critics_fn = model._nets()
+    obs, actions = th.randn(5, 3), th.rand(5, 1) * 2 - 1
+    with th.inference_mode():
+        actor_fn(obs), critics_fn(obs, actions)  # build the stacked copies from the first weights
+    # New tensors of version 0, as the old untrained ones: version counts alone cannot tell them apart.
+    model.actor.load_state_dict({k: v.clone() for k, v in other.actor.state_dict().items()}, assign=True)
+    model.critic.load_state_dict({k: v.clone() for k, v in other.critic.state_dict().items()}, assign=True)
+    assert model._nets() == (actor_fn, critics_fn)  # same modules and optimizers: the same passes
+    with th.inference_mode():
+        mean, log_std = actor_fn(obs)
+        ref_mean, ref_log_std = _modules(other)[0](obs)
+        assert th.allclose(mean, ref_mean, atol=1e-6) and th.allclose(log_std, ref_log_std, atol=1e-6)
+        assert th.allclose(critics_fn(obs, actions), _modules(other)[1](obs, actions), atol=1e-5)
+
+
+def test_version_cache_survives_pickling_and_deep_copies():
+    import copy
+    import pickle
+
+    from sb3_vsmbrl.cache import VersionCache
+
+    weight = th.ones(3)
+    cache: VersionCache[th.Tensor] = VersionCache()
+    builds = []
+
+    def build():
+        builds.append(1)
+        return weight * 2
+
+    assert th.equal(cache.get([weight], build), th.full((3,), 2.0))
+    cache.get([weight], build)
+    assert len(builds) == 1  # unchanged tensor: no rebuild
+    for clone in (copy.deepcopy(cache), pickle.loads(pickle.dumps(cache))):
+        clone.get([weight], build)  # a copy builds anew on first use, then reuses
+        clone.get([weight], build)
+    assert len(builds) == 3
+    weight = th.ones(3)  # another tensor, same version count as the first
+    cache.get([weight], build)
+    assert len(builds) == 4

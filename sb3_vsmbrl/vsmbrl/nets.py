@@ -72,7 +72,6 @@ class FastActor:
         self.layers: Layers = layers
         self.mu: nn.Linear = actor.mu
         self.log_std: nn.Linear = actor.log_std  # type: ignore[assignment]  # an nn.Linear, checked above
-        self.head_params: list[th.Tensor] = [self.mu.weight, self.mu.bias, self.log_std.weight, self.log_std.bias]
         self.heads: VersionCache[list[th.Tensor]] = VersionCache(actor.optimizer)
 
     def close(self) -> None:
@@ -86,7 +85,9 @@ class FastActor:
         for linear, act in self.layers:
             h = F.linear(h, linear.weight, linear.bias)
             h = act(h) if act is not None else h
-        weight, bias = self.heads.get(self.head_params, self._stack_heads)
+        # The parameters as the modules hold them now: ``load_state_dict(..., assign=True)`` replaces them.
+        mu, sigma = self.mu, self.log_std
+        weight, bias = self.heads.get((mu.weight, mu.bias, sigma.weight, sigma.bias), self._stack_heads)
         mean, log_std = F.linear(h, weight, bias).chunk(2, dim=-1)
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
@@ -107,7 +108,7 @@ class FastCritics:
             raise TypeError("critics of different shapes")
         self.acts = [act for _, act in nets[0]]
         linears = [[lin for lin, _ in n] for n in nets]
-        self.params = [p for net in linears for lin in net for p in (lin.weight, lin.bias)]
+        self.linears = [lin for net in linears for lin in net]
 
         def build() -> list[th.Tensor]:
             out = []
@@ -126,7 +127,8 @@ class FastCritics:
     def __call__(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
         x = th.cat([obs if obs.dtype == th.float32 else obs.float(), actions], dim=1)  # (M, S + A)
         h = x.expand(self.n_critics, *x.shape)  # (C, M, S + A)
-        stacked = self.stacked.get(self.params, self.build)
+        # The parameters as the modules hold them now: ``load_state_dict(..., assign=True)`` replaces them.
+        stacked = self.stacked.get([p for lin in self.linears for p in (lin.weight, lin.bias)], self.build)
         for depth, act in enumerate(self.acts):
             h = th.baddbmm(stacked[2 * depth + 1], h, stacked[2 * depth])
             h = act(h) if act is not None else h
