@@ -20,7 +20,7 @@ from typing import NamedTuple
 import torch as th
 
 from sb3_vsmbrl.dynamics.base import OnboardModel, is_int
-from sb3_vsmbrl.scoring import Scorer
+from sb3_vsmbrl.scoring import Scorer, value_sum
 
 # (M, S) observations, (M, A) standard normal noise -> ((M, A) sampled actions, (M, A) mean actions), both in
 # [-1, 1]. The planner draws the noise, so that it decides which candidates share it. Noise None: only the mean
@@ -50,7 +50,8 @@ class Rollout(NamedTuple):
 
 class Plan(NamedTuple):
     actions: th.Tensor  # (B, A) first action of the best candidate (the policy's where every candidate is invalid)
-    best: th.Tensor  # (B,) index of the chosen candidate (``scores.argmax`` unless ``consensus`` kept the mean one)
+    best: th.Tensor  # (B,) index of the chosen candidate (``scores.argmax`` unless ``consensus`` or ``margin`` kept
+    # the mean one)
     scores: th.Tensor  # (B, N) -inf for invalid candidates; the mean over the R draws
     valid: th.Tensor  # (B, N) bool: finite through the whole (alive part of the) rollout
     fallback: th.Tensor  # (B,) bool: no valid candidate, the policy's own action was used
@@ -91,6 +92,8 @@ def shoot(
     batch_invariant: bool = False,
     draws: int = 1,
     consensus: bool = False,
+    margin: float = 0.0,
+    spread_fn: ValueFn | None = None,
     last_step: bool = True,
 ) -> Plan:
     """Shoot ``n_candidates`` trajectories of ``horizon`` steps from each row of ``obs`` and pick the best.
@@ -123,6 +126,13 @@ def shoot(
         if it scores higher than candidate 0 under every one of the R draws; the best eligible one is taken, else
         the mean action (any valid candidate where the mean one is invalid). The planner then overrides its policy
         only where every draw of the model's uncertainty agrees that it should
+    :param margin: kappa >= 0; with ``include_mean`` and kappa > 0, a candidate other than the policy's mean one is
+        eligible only if its score beats candidate 0's by more than kappa * (U_n + U_0) / 2, where U_n is the
+        candidate's value uncertainty summed as eq. 6 sums its values: sum_t gamma^t alive_t spread(s_t, a_t) (the
+        mean over the R draws). Eligibility otherwise works as with ``consensus`` (both may be on). The planner then
+        overrides its policy only by more than the critics themselves are unsure of
+    :param spread_fn: (M, S), (M, A) -> (M,) the value's uncertainty at each pair, >= 0 (VSMBRL: the twin critics'
+        range, max - min); needed when ``margin > 0``, read only then
     :param last_step: step the model at t = H as well, for the reward r_H and the next state s_{H+1} that the
         reward scorers and the imagined buffer read. False saves that step for a scorer of Q-values alone
         (value_sum: eq. 6 needs s_0..s_H): the rollout's last transition then holds s_H as its next state, reward 0
@@ -135,6 +145,12 @@ def shoot(
     R = int(R)
     if consensus and not include_mean:
         raise ValueError("consensus=True needs include_mean=True: it compares every candidate with the policy's mean one")
+    if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not 0.0 <= margin < float("inf"):
+        raise ValueError(f"margin must be a finite number >= 0, got {margin!r}")
+    if margin != 0.0 and not include_mean:
+        raise ValueError(f"margin={margin!r} needs include_mean=True: it compares every candidate with the policy's mean one")
+    if margin != 0.0 and spread_fn is None:
+        raise ValueError(f"margin={margin!r} needs spread_fn: the value uncertainty the margin is measured in")
     D = model.noise_dim
     # With R == 1 the draws have the shapes (and so the numbers) of a single rollout.
     eps0 = _draw(generator, obs, Bn, 1, N, A)  # (B', 1, N, A) a_0 noise, per candidate, shared by its draws
@@ -200,8 +216,18 @@ def shoot(
     valid_draws = valid_draws & th.isfinite(draw_scores)
     valid = valid_draws.all(dim=1)  # (B, N)
     scores = th.where(valid, draw_scores.mean(dim=1), -th.inf)  # (B, N)
-    if consensus:
-        wins = (draw_scores > draw_scores[:, :, :1]).all(dim=1)  # (B, N): beats the mean candidate under every draw
+    if consensus or margin > 0:
+        wins = th.ones_like(valid)  # (B, N)
+        if consensus:
+            wins &= (draw_scores > draw_scores[:, :, :1]).all(dim=1)  # beats the mean candidate under every draw
+        if margin > 0:
+            assert spread_fn is not None
+            spread_t = spread_fn(obs_t.reshape(-1, obs_t.shape[-1]), act_t.reshape(-1, A)).reshape(rew_t.shape)
+            spread_t = th.where(ok_t, spread_t, 0.0)  # (H+1, B, R*N)
+            # U (B, N): the uncertainty of each candidate's score, weighted as value_sum weighs its Q-values
+            spread = value_sum(rewards.permute(1, 2, 0), spread_t.permute(1, 2, 0), alive_t.permute(1, 2, 0), gamma)
+            spread = spread.reshape(B, R, N).mean(dim=1)
+            wins &= scores - scores[:, :1] > margin * 0.5 * (spread + spread[:, :1])
         wins[:, 0] = True
         # Where the mean candidate itself is invalid, there is nothing to beat: every valid candidate is eligible.
         eligible = valid & (wins | ~valid[:, :1])  # (B, N)

@@ -93,6 +93,9 @@ def test_dynamics_kwargs_of_the_wrong_model_are_named():
         (dict(common_noise="yes"), "common_noise"),
         (dict(consensus_draws=-1), "consensus_draws"),
         (dict(consensus_draws=2.0), "consensus_draws"),
+        (dict(critic_margin=-0.5), "critic_margin"),
+        (dict(critic_margin=float("nan")), "critic_margin"),
+        (dict(critic_margin="1"), "critic_margin"),
         (dict(eval_n_trajectories=0), "eval_n_trajectories"),
         (dict(eval_n_trajectories=1.5), "eval_n_trajectories"),
         (dict(dynamics_kwargs=dict(hidden_size=0)), "hidden_size"),
@@ -119,6 +122,7 @@ def test_a_scoring_whose_output_depends_on_the_horizon_is_refused():
         (dict(gamma=1.5), "gamma"),
         (dict(imagined_batch_size=10**7), "imagined_batch_size"),
         (dict(consensus_draws=-2), "consensus_draws"),
+        (dict(critic_margin=float("inf")), "critic_margin"),
     ],
 )
 def test_load_checks_what_the_constructor_checks(tiny, tmp_path, overrides, name):

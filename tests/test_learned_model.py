@@ -116,6 +116,35 @@ def test_a_plan_without_its_last_model_step_never_reaches_d1(tiny):
         model._collecting = False
 
 
+def test_critic_margin_changes_deterministic_plans_only_and_load_switches_it_on(tiny, tmp_path):
+    model = VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, **tiny).learn(200)
+    del model.critic_margin  # as a model saved before the setting existed
+    model.save(tmp_path / "m")
+    assert VSMBRL.load(tmp_path / "m").critic_margin == 0.0  # the constructor's default
+    model.critic_margin = 0.0
+    margin = VSMBRL.load(tmp_path / "m", critic_margin=1.0)
+    assert margin.critic_margin == 1.0
+    obs = th.randn(64, 3, generator=th.Generator().manual_seed(0))
+    margin._train_generator.set_state(model._train_generator.get_state())
+    a, b = model.plan(obs), margin.plan(obs)  # training plans: unchanged
+    assert th.equal(a.actions, b.actions) and th.equal(a.scores, b.scores)
+    plain, plan = model.plan(obs, deterministic=True), margin.plan(obs, deterministic=True)
+    assert th.equal(plain.scores, plan.scores)
+    # The same candidates and scores; another than the mean one only where it wins by more than the critics'
+    # disagreement, summed over its rollout as eq. 6 sums its values.
+    r = plan.rollout
+    q1, q2 = (q.squeeze(-1) for q in margin.critic(r.obs.reshape(-1, 3), r.actions.reshape(-1, 1)))
+    spread = th.where(r.ok, (q1 - q2).abs().reshape(r.ok.shape), 0.0)  # (H+1, B, N)
+    from sb3_vsmbrl.scoring import value_sum
+
+    u = value_sum(spread, spread.permute(1, 2, 0), r.alive.permute(1, 2, 0), margin.gamma)  # (B, N)
+    eligible = plan.scores - plan.scores[:, :1] > 0.5 * (u + u[:, :1])
+    eligible[:, 0] = True
+    expected = th.where(eligible, plan.scores, -th.inf).argmax(dim=1)
+    assert th.equal(plan.best, expected)
+    assert (plan.best == 0).sum() > (plain.best == 0).sum()  # it keeps the policy's mean action more often
+
+
 def test_consensus_draws_change_deterministic_plans_only_and_load_switches_them_on(tiny, tmp_path):
     model = VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, **tiny).learn(200)
     model.save(tmp_path / "m")

@@ -95,7 +95,7 @@ def test_the_planners_policy_fn_gives_the_mean_alone_without_noise(tiny):
     """``policy_fn(obs, None)`` (the mean policy's later steps of a deterministic plan) is the mean action twice, the
     same numbers as the mean half of a sampled call; with noise it is SAC's squashed Gaussian sample."""
     model = VSMBRL("MlpPolicy", "Pendulum-v1", **tiny, seed=0)
-    policy_fn, _ = model._planner_fns()
+    policy_fn, _, _ = model._planner_fns()
     obs, noise = th.randn(5, 3), th.randn(5, 1)
     with th.inference_mode():
         sampled, mean = policy_fn(obs, noise)

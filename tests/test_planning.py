@@ -260,6 +260,44 @@ def test_draws_and_consensus_are_checked():
         shoot(*args, action_dim=1, draws=2, consensus=True)
 
 
+def abs_action_spread(obs, actions):
+    """The value uncertainty at a pair is |a|: candidate n's U is |a_0| + 0.25 (gamma + ... + gamma^H)."""
+    return actions[:, 0].abs()
+
+
+@pytest.mark.parametrize("margin", [0.0, 0.3, 100.0])
+def test_margin_takes_another_candidate_only_by_more_than_the_spread(margin):
+    s0 = th.tensor([[0.0], [0.6], [-0.3], [-1.5]])
+    H, gamma = 2, 0.9
+    args = (s0, LinearModel(), fixed_policy, critic, value_sum, 5, H, gamma)
+    plan = shoot(*args, include_mean=True, action_dim=1, margin=margin, spread_fn=abs_action_spread)
+    plain = shoot(*args, include_mean=True, action_dim=1)
+    assert th.equal(plan.scores, plain.scores)  # the margin changes which candidate is taken, not the scores
+    first = th.cat([th.tensor([0.25]), CANDIDATES[1:]]).abs()  # (N,) |a_0| of each candidate
+    spread = first + 0.25 * (gamma + gamma**2)  # (N,) U_n, closed form
+    eligible = plain.scores - plain.scores[:, :1] > margin * 0.5 * (spread + spread[0])  # (B, N)
+    eligible[:, 0] = True
+    expected = th.where(eligible, plain.scores, -th.inf).argmax(dim=1)
+    assert th.equal(plan.best, expected)
+    if margin == 0.0:
+        assert th.equal(plan.best, plain.scores.argmax(dim=1))
+    elif margin == 0.3:  # both outcomes: some envs keep the mean action, others take a candidate that wins enough
+        assert (expected == 0).any() and (expected != 0).any() and not th.equal(expected, plain.best)
+    else:
+        assert (plan.best == 0).all() and th.equal(plan.actions, th.full((4, 1), 0.25))
+
+
+def test_margin_is_checked():
+    args = (th.zeros(1, 1), LinearModel(), fixed_policy, critic, value_sum, 5, 1, 0.9)
+    for bad in (-0.1, float("nan"), float("inf"), True, "1"):
+        with pytest.raises(ValueError, match="margin"):
+            shoot(*args, include_mean=True, action_dim=1, margin=bad, spread_fn=abs_action_spread)
+    with pytest.raises(ValueError, match="include_mean"):
+        shoot(*args, action_dim=1, margin=1.0, spread_fn=abs_action_spread)
+    with pytest.raises(ValueError, match="spread_fn"):
+        shoot(*args, include_mean=True, action_dim=1, margin=1.0)
+
+
 class RecordingLogger:
     def __init__(self):
         self.means, self.values = {}, {}

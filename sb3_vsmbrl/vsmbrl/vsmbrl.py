@@ -3,6 +3,8 @@ by value summation (Raisi et al., "Value Summation: A Novel Scoring Function for
 
 from __future__ import annotations
 
+import functools
+import inspect
 import time
 import warnings
 from typing import Any, ClassVar, TypeVar
@@ -96,8 +98,16 @@ SETTINGS = (
     "termination_fn",
     "common_noise",
     "consensus_draws",
+    "critic_margin",
     "eval_n_trajectories",
 )
+
+
+@functools.cache
+def _setting_defaults() -> dict[str, Any]:
+    """The constructor's default of each name in :data:`SETTINGS`."""
+    parameters = inspect.signature(VSMBRL.__init__).parameters
+    return {name: parameters[name].default for name in SETTINGS}
 
 
 def check_settings(**settings: Any) -> None:
@@ -139,6 +149,9 @@ def check_settings(**settings: Any) -> None:
         raise ValueError(f"dynamics={settings['dynamics']!r} is unknown: use one of {list(DYNAMICS)}")
     if settings["q_reduction"] not in ("min", "mean"):
         raise ValueError(f"q_reduction={settings['q_reduction']!r} is unknown: use 'min' or 'mean'")
+    margin = settings["critic_margin"]
+    if isinstance(margin, bool) or not isinstance(margin, (int, float, np.floating)) or not 0.0 <= margin < np.inf:
+        raise ValueError(f"critic_margin must be a finite number >= 0, got {margin!r}")
     if not isinstance(settings["common_noise"], bool):
         raise ValueError(f"common_noise must be True or False, got {settings['common_noise']!r}")
     if settings["planning"] and settings["use_sde"]:
@@ -187,6 +200,14 @@ class VSMBRL(SAC):
         plans are unchanged, so ``VSMBRL.load(path, consensus_draws=R)`` switches it on a trained model. For
         learned models: the exact simulator has no draws, so its R rollouts are the same one at R times the cost.
         Opt-in; measured in docs/benchmarks.md
+    :param critic_margin: kappa; 0 (the paper) takes the best-scoring candidate in deterministic plans; kappa > 0
+        overrides the policy's mean action only with a candidate whose score beats the mean candidate's by more than
+        kappa times their twin critics' disagreement (max - min over the critics, summed over each rollout as eq. 6
+        sums its Q-values, the mean of the two candidates'; see ``margin`` in :func:`sb3_vsmbrl.planning.shoot`),
+        so the planner overrides its policy only by more than the critics are unsure of. One more critic pass per
+        plan; training plans are unchanged, so ``VSMBRL.load(path, critic_margin=1.0)`` switches it on a trained
+        model, and it combines with ``consensus_draws``. Needs ``n_critics >= 2`` to have a disagreement (with one
+        critic every candidate's U is 0 and the margin is 0). Opt-in; measured in docs/benchmarks.md
     :param eval_n_trajectories: candidates of a deterministic plan (evaluation, deployment); None uses
         ``n_trajectories`` (the paper). Training plans and the imagined updates keep ``n_trajectories``, so
         ``VSMBRL.load(path, eval_n_trajectories=16)`` changes how a trained agent acts and nothing of how it learns.
@@ -239,6 +260,7 @@ class VSMBRL(SAC):
         imagined_warmup: int = 2_000,
         common_noise: bool = True,
         consensus_draws: int = 0,
+        critic_margin: float = 0.0,
         eval_n_trajectories: int | None = None,
         termination_fn: TerminationFn | None = None,
         env_id: str | None = None,
@@ -305,6 +327,7 @@ class VSMBRL(SAC):
         self.imagined_warmup = imagined_warmup
         self.common_noise = common_noise
         self.consensus_draws = consensus_draws
+        self.critic_margin = critic_margin
         self.eval_n_trajectories = eval_n_trajectories
         self.termination_fn = termination_fn
         self.env_id = env_id
@@ -315,6 +338,9 @@ class VSMBRL(SAC):
     # ------------------------------------------------------------------ setup
     def _setup_model(self) -> None:
         # Again here: ``load(path, **overrides)`` sets attributes without going through the constructor.
+        for name, default in _setting_defaults().items():
+            if not hasattr(self, name):  # a zip saved before this setting existed: the constructor's default
+                setattr(self, name, default)
         check_settings(**{name: getattr(self, name) for name in SETTINGS})
         super()._setup_model()
         if self.planning:
@@ -393,12 +419,13 @@ class VSMBRL(SAC):
         """
         return self._fast_nets.get(self.actor, self.critic)
 
-    def _planner_fns(self) -> tuple[PolicyFn, ValueFn]:
+    def _planner_fns(self) -> tuple[PolicyFn, ValueFn, ValueFn]:
         """The planner's policy and value functions, resolved once per :meth:`plan` call (not per horizon step).
 
         ``policy_fn``: (M, S), (M, A) standard normal noise -> sampled and mean squashed-Gaussian actions (M, A)
         (noise None: the mean twice);
-        ``value_fn``: (M, S), (M, A) -> (M,) the twin critics reduced by ``q_reduction``.
+        ``value_fn``: (M, S), (M, A) -> (M,) the twin critics reduced by ``q_reduction``;
+        ``spread_fn``: (M, S), (M, A) -> (M,) their range, max - min (``critic_margin``'s unit).
         """
         actor_fn, critics_fn = self._nets()
         use_min = self.q_reduction == "min"
@@ -414,7 +441,11 @@ class VSMBRL(SAC):
             q = critics_fn(obs, actions)  # (n_critics, M)
             return q.min(dim=0).values if use_min else q.mean(dim=0)
 
-        return policy_fn, value_fn
+        def spread_fn(obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+            q = critics_fn(obs, actions)  # (n_critics, M)
+            return q.max(dim=0).values - q.min(dim=0).values
+
+        return policy_fn, value_fn, spread_fn
 
     def plan(self, obs: th.Tensor, deterministic: bool = False) -> Plan:
         """Run the planner on (B, S) observations already on ``self.device``; see :func:`sb3_vsmbrl.planning.shoot`.
@@ -429,7 +460,7 @@ class VSMBRL(SAC):
             generator.manual_seed(self._plan_seed)
         else:
             generator = self._train_generator
-        policy_fn, value_fn = self._planner_fns()
+        policy_fn, value_fn, spread_fn = self._planner_fns()
         self._sync_normalization()
         n_candidates = self.n_trajectories
         if deterministic and self.eval_n_trajectories is not None:
@@ -451,6 +482,8 @@ class VSMBRL(SAC):
             batch_invariant=deterministic,
             draws=int(self.consensus_draws) if deterministic and self.consensus_draws > 0 else 1,
             consensus=deterministic and self.consensus_draws > 0,
+            margin=float(self.critic_margin) if deterministic else 0.0,
+            spread_fn=spread_fn,
             last_step=self._collecting or reads_rewards(self.scorer),
         )
 
