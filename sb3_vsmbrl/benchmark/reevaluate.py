@@ -4,9 +4,9 @@
 A setting that only changes how a trained VSMBRL acts (:data:`ACTING_SETTINGS`: ``eval_n_trajectories``,
 ``consensus_draws``, ``critic_margin``, ``n_trajectories``, ``horizon``, ``scoring``, ``q_reduction``,
 ``common_noise``) can be compared on identical training this way: every checkpoint is loaded once per variant
-(``VSMBRL.load(zip, **overrides)``), and every variant, the saved settings ("planner") and the actor alone ("actor") play the same episodes (the same
-evaluation env seed for all of them at a checkpoint). One ``reevaluate.csv`` per run folder: a row per (checkpoint,
-variant); a later call replaces the rows it evaluates again and keeps the others.
+(``VSMBRL.load(zip, **overrides)``), and every variant, the saved settings ("planner") and the actor alone ("actor")
+play the same episodes (the same evaluation env seed for all of them at a checkpoint). One ``reevaluate.csv`` per
+run folder: a row per (checkpoint, variant); a later call replaces the rows it evaluates again and keeps the others.
 """
 
 from __future__ import annotations
