@@ -344,3 +344,20 @@ def test_plan_counters_and_logs_match_the_rollout(nan_candidates):
     }
     assert all(0.0 <= v[0] <= 1.0 for k, v in logger.means.items() if "disagree" in k)
     assert logger.values["planner/invalid_candidates"] == n_invalid and logger.values["dynamics/val_mse"] == 0.5
+
+
+@pytest.mark.parametrize("draws", [1, 3])
+def test_scorer_disagreement_reads_plans_with_draws(draws):
+    from sb3_vsmbrl.vsmbrl.diagnostics import scorer_disagreement
+
+    B, N = 16, len(CANDIDATES)
+    plan = shoot(
+        th.zeros(B, 1), RewardNoiseModel(), zero_mean_policy, critic, value_sum, N, 1, 0.9,
+        th.Generator().manual_seed(0), include_mean=True, action_dim=1, draws=draws,
+    )  # fmt: skip
+    shares = scorer_disagreement(plan, 0.9)
+    r = plan.rollout
+    args = (r.rewards.permute(1, 2, 0), r.q_values.permute(1, 2, 0), r.alive.permute(1, 2, 0), 0.9)
+    picks = {f.__name__: f(*args).reshape(B, draws, N).mean(dim=1).argmax(dim=1) for f in (value_sum, reward_sum)}
+    assert th.equal(shares["value_sum_vs_reward_sum"], (picks["value_sum"] != picks["reward_sum"]).float().mean())
+    assert set(shares) == {"value_sum_vs_reward_sum", "value_sum_vs_reward_value", "reward_sum_vs_reward_value"}

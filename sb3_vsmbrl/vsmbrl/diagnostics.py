@@ -65,10 +65,15 @@ def log_plan(
 
 def scorer_disagreement(plan: Plan, gamma: float) -> dict[str, th.Tensor]:
     """Share of envs where two of the built-in scorers would pick different candidates on the same rollouts (0-d
-    tensors, read by the caller)."""
+    tensors, read by the caller). With R > 1 draws per candidate, each scorer scores a candidate by the mean over its
+    draws, as the plan did."""
     r = plan.rollout
-    args = (r.rewards.permute(1, 2, 0), r.q_values.permute(1, 2, 0), r.alive.permute(1, 2, 0), gamma)
+    B, N = plan.scores.shape
+    args = (r.rewards.permute(1, 2, 0), r.q_values.permute(1, 2, 0), r.alive.permute(1, 2, 0), gamma)  # (B, R*N, H+1)
     neg_inf = th.full_like(plan.scores, -th.inf)
-    picks = {name: th.where(plan.valid, fn(*args), neg_inf).argmax(dim=1) for name, fn in SCORERS.items()}
+    picks = {
+        name: th.where(plan.valid, fn(*args).reshape(B, -1, N).mean(dim=1), neg_inf).argmax(dim=1)  # (B,)
+        for name, fn in SCORERS.items()
+    }
     names = list(SCORERS)
     return {f"{a}_vs_{b}": (picks[a] != picks[b]).float().mean() for i, a in enumerate(names) for b in names[i + 1 :]}
