@@ -116,6 +116,29 @@ def test_a_plan_without_its_last_model_step_never_reaches_d1(tiny):
         model._collecting = False
 
 
+def test_a_saved_agent_keeps_its_ensemble_settings_when_a_default_changes(tiny, tmp_path, monkeypatch):
+    """The zip records every ensemble setting, the defaults too: a release that changes a default (as
+    ``aleatoric_noise`` changed once) does not change how a saved agent plans once loaded."""
+    import inspect
+
+    from sb3_vsmbrl.dynamics.ensemble import EnsembleDynamics
+
+    model = VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, **tiny)
+    assert model.dynamics_kwargs["aleatoric_noise"] is False and model.dynamics_kwargs["n_members"] == 3
+    assert set(model.dynamics_kwargs) == set(inspect.signature(EnsembleDynamics).parameters) - {
+        "obs_dim", "action_dim", "termination_fn", "device"
+    }  # fmt: skip
+    model.save(tmp_path / "m")
+    names = list(inspect.signature(EnsembleDynamics).parameters)[4:]  # the settings after the fixed arguments
+    defaults = dict(zip(names, EnsembleDynamics.__init__.__defaults__[1:], strict=True))
+    changed = {**defaults, "aleatoric_noise": True}
+    monkeypatch.setattr(EnsembleDynamics.__init__, "__defaults__", ("cpu", *changed.values()))
+    assert VSMBRL("MlpPolicy", "Pendulum-v1", **tiny).dynamics_model.aleatoric_noise  # a new agent: the new default
+    loaded = VSMBRL.load(tmp_path / "m")
+    assert loaded.dynamics_model.aleatoric_noise is False  # the saved agent: its own
+    assert loaded.dynamics_kwargs == model.dynamics_kwargs
+
+
 def test_critic_margin_changes_deterministic_plans_only_and_load_switches_it_on(tiny, tmp_path):
     model = VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, **tiny).learn(200)
     del model.critic_margin  # as a model saved before the setting existed

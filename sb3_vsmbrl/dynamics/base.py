@@ -90,6 +90,17 @@ def unknown_arguments(cls: type, kwargs: dict[str, Any], fixed: tuple[str, ...])
     return sorted(set(kwargs) - set(allowed)), allowed
 
 
+def resolved_kwargs(cls: type, kwargs: dict[str, Any], fixed: tuple[str, ...]) -> dict[str, Any]:
+    """``kwargs`` completed with the constructor defaults of ``cls`` for every argument it does not set (less
+    ``fixed`` and arguments without a default), in the constructor's order."""
+    defaults = {
+        name: p.default
+        for name, p in inspect.signature(cls).parameters.items()
+        if name not in fixed and p.default is not inspect.Parameter.empty
+    }
+    return {**defaults, **kwargs}
+
+
 def check_kwargs(cls: type, kwargs: dict[str, Any], fixed: tuple[str, ...]) -> None:
     """Unknown ``dynamics_kwargs`` keys are an error naming the keys the chosen model takes.
 

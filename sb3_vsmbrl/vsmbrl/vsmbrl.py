@@ -22,7 +22,7 @@ from torch.nn import functional as F
 
 from sb3_vsmbrl.buffers import ImaginedReplayBuffer
 from sb3_vsmbrl.dynamics import DYNAMICS
-from sb3_vsmbrl.dynamics.base import OnboardModel, check_kwargs, is_int
+from sb3_vsmbrl.dynamics.base import OnboardModel, check_kwargs, is_int, resolved_kwargs
 from sb3_vsmbrl.envs.termination import TerminationFn, get_termination_fn, nondefault_kwargs
 from sb3_vsmbrl.optim import fused_adam_supported
 from sb3_vsmbrl.planning import Plan, PolicyFn, ValueFn, shoot
@@ -217,7 +217,8 @@ class VSMBRL(SAC):
     :param env_id: registered id of the env, used to pick the termination function and the simulator; inferred
         from ``env`` when it is a string or a registered env
     :param dynamics_kwargs: keyword arguments of the on-board model (for the ensemble:
-        :class:`sb3_vsmbrl.dynamics.ensemble.EnsembleDynamics`)
+        :class:`sb3_vsmbrl.dynamics.ensemble.EnsembleDynamics`, completed with its defaults when the model is built,
+        so that the zip records every setting and a later change of a default does not change a saved agent)
     """
 
     # Flat Box observations only (_check_spaces), so SAC's CnnPolicy and MultiInputPolicy have nothing to plan on.
@@ -392,7 +393,12 @@ class VSMBRL(SAC):
         from sb3_vsmbrl.dynamics.ensemble import EnsembleDynamics
 
         obs_dim, action_dim = _flat_dim(self.observation_space), _flat_dim(self.action_space)
-        check_kwargs(EnsembleDynamics, self.dynamics_kwargs, fixed=("obs_dim", "action_dim", "termination_fn", "device"))
+        fixed = ("obs_dim", "action_dim", "termination_fn", "device")
+        check_kwargs(EnsembleDynamics, self.dynamics_kwargs, fixed=fixed)
+        # Every setting of the ensemble, its defaults included, goes into the zip: a later release that changes a
+        # default does not change how a saved agent plans once loaded. (A zip saved before this holds only the keys
+        # its user set, and takes today's defaults for the others.)
+        self.dynamics_kwargs = resolved_kwargs(EnsembleDynamics, self.dynamics_kwargs, fixed)
         termination = self.termination_fn
         if termination is None:
             termination = get_termination_fn(self.env_id)
