@@ -50,8 +50,8 @@ class Rollout(NamedTuple):
 
 class Plan(NamedTuple):
     actions: th.Tensor  # (B, A) first action of the best candidate (the policy's where every candidate is invalid)
-    best: th.Tensor  # (B,) index of the chosen candidate (``scores.argmax`` unless ``consensus`` or ``margin`` kept
-    # the mean one)
+    best: th.Tensor  # (B,) index of the chosen candidate: ``scores.argmax``, or with ``consensus`` or ``margin`` the
+    # best eligible one (the mean one, candidate 0, where no other is eligible)
     scores: th.Tensor  # (B, N) -inf for invalid candidates; the mean over the R draws
     valid: th.Tensor  # (B, N) bool: finite through the whole (alive part of the) rollout
     fallback: th.Tensor  # (B,) bool: no valid candidate, the policy's own action was used
@@ -130,7 +130,8 @@ def shoot(
         eligible only if its score beats candidate 0's by more than kappa * (U_n + U_0) / 2, where U_n is the
         candidate's value uncertainty summed as eq. 6 sums its values: sum_t gamma^t alive_t spread(s_t, a_t) (the
         mean over the R draws). Eligibility otherwise works as with ``consensus`` (both may be on). The planner then
-        overrides its policy only by more than the critics themselves are unsure of
+        overrides its policy only by more than the critics themselves are unsure of. U is in value_sum's unit; with
+        a reward scorer the gaps are not (use it with value_sum)
     :param spread_fn: (M, S), (M, A) -> (M,) the value's uncertainty at each pair, >= 0 (VSMBRL: the twin critics'
         range, max - min); needed when ``margin > 0``, read only then
     :param last_step: step the model at t = H as well, for the reward r_H and the next state s_{H+1} that the

@@ -139,12 +139,23 @@ def test_a_saved_agent_keeps_its_ensemble_settings_when_a_default_changes(tiny, 
     assert loaded.dynamics_kwargs == model.dynamics_kwargs
 
 
+def test_load_merges_dynamics_kwargs_into_the_saved_ones(tiny, tmp_path):
+    """A ``dynamics_kwargs`` given at load changes the keys it names and keeps the others, the ensemble's sizes that
+    its saved weights need among them (SB3 would replace the whole dict, and the weights would not fit)."""
+    model = VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, **tiny).learn(200)
+    model.save(tmp_path / "m")
+    loaded = VSMBRL.load(tmp_path / "m", dynamics_kwargs=dict(aleatoric_noise=True))
+    assert loaded.dynamics_kwargs == {**model.dynamics_kwargs, "aleatoric_noise": True}
+    assert loaded.dynamics_model.aleatoric_noise is True and loaded.dynamics_model.ensemble.n_members == 3
+    obs = th.zeros(2, 3)
+    for name, value in model.dynamics_model.ensemble.state_dict().items():
+        assert th.equal(loaded.dynamics_model.ensemble.state_dict()[name], value)
+    assert loaded.plan(obs, deterministic=True).actions.shape == (2, 1)
+
+
 def test_critic_margin_changes_deterministic_plans_only_and_load_switches_it_on(tiny, tmp_path):
     model = VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, **tiny).learn(200)
-    del model.critic_margin  # as a model saved before the setting existed
     model.save(tmp_path / "m")
-    assert VSMBRL.load(tmp_path / "m").critic_margin == 0.0  # the constructor's default
-    model.critic_margin = 0.0
     margin = VSMBRL.load(tmp_path / "m", critic_margin=1.0)
     assert margin.critic_margin == 1.0
     obs = th.randn(64, 3, generator=th.Generator().manual_seed(0))

@@ -150,3 +150,22 @@ def test_version_cache_survives_pickling_and_deep_copies():
     weight = th.ones(3)  # another tensor, same version count as the first
     cache.get([weight], build)
     assert len(builds) == 4
+
+
+def test_deep_copies_and_unpickled_agents_plan_with_their_own_networks(tiny):
+    """The planner's passes of a copy read the copy's weights, not those of the agent it was copied from."""
+    import copy
+    import pickle
+
+    model = VSMBRL("MlpPolicy", "Pendulum-v1", **tiny, seed=0).learn(200)
+    obs, actions = th.randn(6, 3), th.rand(6, 1) * 2 - 1
+    with th.inference_mode():
+        model._nets()[1](obs, actions)  # the original's stacked copies are built
+    twins = [copy.deepcopy(model), pickle.loads(pickle.dumps(model))]
+    model.learn(200)  # the original moves on; the copies keep their weights
+    for twin in twins:
+        actor_fn, critics_fn = twin._nets()
+        with th.inference_mode():
+            assert th.allclose(critics_fn(obs, actions), _modules(twin)[1](obs, actions), atol=1e-5)
+            assert th.allclose(actor_fn(obs)[0], _modules(twin)[0](obs)[0], atol=1e-6)
+            assert not th.allclose(critics_fn(obs, actions), _modules(model)[1](obs, actions), atol=1e-3)

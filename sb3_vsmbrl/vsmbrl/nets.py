@@ -107,28 +107,30 @@ class FastCritics:
         if len({tuple((lin.weight.shape, act) for lin, act in n) for n in nets}) != 1:
             raise TypeError("critics of different shapes")
         self.acts = [act for _, act in nets[0]]
-        linears = [[lin for lin, _ in n] for n in nets]
-        self.linears = [lin for net in linears for lin in net]
-
-        def build() -> list[th.Tensor]:
-            out = []
-            for depth in range(len(self.acts)):
-                out.append(th.stack([net[depth].weight.t() for net in linears]))  # (C, in, out)
-                out.append(th.stack([net[depth].bias for net in linears]).unsqueeze(1))  # (C, 1, out)
-            return out
-
-        self.build = build
+        #: the critics' Linear layers, critic-major: critic c's layer d at ``c * depth + d``
+        self.linears = [lin for n in nets for lin, _ in n]
         self.stacked: VersionCache[list[th.Tensor]] = VersionCache(critic.optimizer)
         self.n_critics = len(nets)
 
     def close(self) -> None:
         self.stacked.close()
 
+    def _stack(self) -> list[th.Tensor]:
+        """Per layer, the (C, in, out) weights and (C, 1, out) biases of the C critics, from the layers as they are
+        now (a method, not a closure over the modules: a deep copy or an unpickled agent stacks its own)."""
+        depth = len(self.acts)
+        out = []
+        for d in range(depth):
+            layers = self.linears[d::depth]  # layer d of every critic
+            out.append(th.stack([lin.weight.t() for lin in layers]))  # (C, in, out)
+            out.append(th.stack([lin.bias for lin in layers]).unsqueeze(1))  # (C, 1, out)
+        return out
+
     def __call__(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
         x = th.cat([obs if obs.dtype == th.float32 else obs.float(), actions], dim=1)  # (M, S + A)
         h = x.expand(self.n_critics, *x.shape)  # (C, M, S + A)
         # The parameters as the modules hold them now: ``load_state_dict(..., assign=True)`` replaces them.
-        stacked = self.stacked.get([p for lin in self.linears for p in (lin.weight, lin.bias)], self.build)
+        stacked = self.stacked.get([p for lin in self.linears for p in (lin.weight, lin.bias)], self._stack)
         for depth, act in enumerate(self.acts):
             h = th.baddbmm(stacked[2 * depth + 1], h, stacked[2 * depth])
             h = act(h) if act is not None else h
@@ -144,6 +146,11 @@ class PlannerNets:
     def __init__(self) -> None:
         self._owners: tuple[Any, ...] = ()
         self._fns: tuple[Any, Any] | None = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        # A deep copy or an unpickled agent builds its passes from its own networks (the module fallbacks are
+        # closures over the networks they were built for, and lambdas do not pickle).
+        return {"_owners": (), "_fns": None}
 
     def get(self, actor: Actor, critic: ContinuousCritic) -> tuple[Any, Any]:
         """:return: ``actor_fn`` (M, S) -> mean, log_std (M, A) and ``critics_fn`` (M, S), (M, A) -> (C, M)"""

@@ -3,8 +3,6 @@ by value summation (Raisi et al., "Value Summation: A Novel Scoring Function for
 
 from __future__ import annotations
 
-import functools
-import inspect
 import time
 import warnings
 from typing import Any, ClassVar, TypeVar
@@ -103,13 +101,6 @@ SETTINGS = (
 )
 
 
-@functools.cache
-def _setting_defaults() -> dict[str, Any]:
-    """The constructor's default of each name in :data:`SETTINGS`."""
-    parameters = inspect.signature(VSMBRL.__init__).parameters
-    return {name: parameters[name].default for name in SETTINGS}
-
-
 def check_settings(**settings: Any) -> None:
     """Check VSMBRL's own settings (the names of :data:`SETTINGS`); run by the constructor and again by
     ``_setup_model`` (so ``load`` with overrides checks them too).
@@ -150,7 +141,7 @@ def check_settings(**settings: Any) -> None:
     if settings["q_reduction"] not in ("min", "mean"):
         raise ValueError(f"q_reduction={settings['q_reduction']!r} is unknown: use 'min' or 'mean'")
     margin = settings["critic_margin"]
-    if isinstance(margin, bool) or not isinstance(margin, (int, float, np.floating)) or not 0.0 <= margin < np.inf:
+    if isinstance(margin, bool) or not isinstance(margin, (int, float, np.integer, np.floating)) or not 0.0 <= margin < np.inf:
         raise ValueError(f"critic_margin must be a finite number >= 0, got {margin!r}")
     if not isinstance(settings["common_noise"], bool):
         raise ValueError(f"common_noise must be True or False, got {settings['common_noise']!r}")
@@ -200,7 +191,9 @@ class VSMBRL(SAC):
         plans are unchanged, so ``VSMBRL.load(path, consensus_draws=R)`` switches it on a trained model. For
         learned models: the exact simulator has no draws, so its R rollouts are the same one at R times the cost.
         Opt-in; measured in docs/benchmarks.md
-    :param critic_margin: kappa; 0 (the paper) takes the best-scoring candidate in deterministic plans; kappa > 0
+    :param critic_margin: kappa, for value_sum scoring (the unit sums Q-ranges as eq. 6 sums Q-values, which a
+        reward scorer's gaps are not measured in); 0 (the paper) takes the best-scoring candidate in deterministic
+        plans; kappa > 0
         overrides the policy's mean action only with a candidate whose score beats the mean candidate's by more than
         kappa times their twin critics' disagreement (max - min over the critics, summed over each rollout as eq. 6
         sums its Q-values, the mean of the two candidates'; see ``margin`` in :func:`sb3_vsmbrl.planning.shoot`),
@@ -339,9 +332,6 @@ class VSMBRL(SAC):
     # ------------------------------------------------------------------ setup
     def _setup_model(self) -> None:
         # Again here: ``load(path, **overrides)`` sets attributes without going through the constructor.
-        for name, default in _setting_defaults().items():
-            if not hasattr(self, name):  # a zip saved before this setting existed: the constructor's default
-                setattr(self, name, default)
         check_settings(**{name: getattr(self, name) for name in SETTINGS})
         super()._setup_model()
         if self.planning:
@@ -747,8 +737,15 @@ class VSMBRL(SAC):
 
     @classmethod
     def load(cls: type[SelfVSMBRL], path: Any, env: GymEnv | None = None, **kwargs: Any) -> SelfVSMBRL:  # type: ignore[override]
-        """SB3's ``load``, after checking that the zip holds a VSMBRL model (a SAC zip would fail deep inside)."""
-        _check_is_vsmbrl_zip(path)
+        """SB3's ``load``, after checking that the zip holds a VSMBRL model (a SAC zip would fail deep inside).
+
+        Every keyword replaces the saved attribute of that name, as in SB3, except ``dynamics_kwargs``, whose keys
+        are merged into the saved ones: ``load(path, dynamics_kwargs=dict(aleatoric_noise=True))`` changes that
+        setting and keeps the saved ensemble's sizes (which its saved weights need).
+        """
+        saved = _check_is_vsmbrl_zip(path)
+        if isinstance(kwargs.get("dynamics_kwargs"), dict) and isinstance(saved.get("dynamics_kwargs"), dict):
+            kwargs["dynamics_kwargs"] = {**saved["dynamics_kwargs"], **kwargs["dynamics_kwargs"]}
         return super().load(path, env=env, **kwargs)
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -758,8 +755,11 @@ class VSMBRL(SAC):
         return state_dicts, tensors
 
 
-def _check_is_vsmbrl_zip(path: Any) -> None:
-    """A clear error when ``path`` is a zip of another SB3 algorithm (SAC's has no planner settings)."""
+def _check_is_vsmbrl_zip(path: Any) -> dict[str, Any]:
+    """A clear error when ``path`` is a zip of another SB3 algorithm (SAC's has no planner settings).
+
+    :return: the zip's saved attributes as stored (JSON), or {} where SB3's own load will say what is wrong
+    """
     import io
     import json
     import pathlib
@@ -770,12 +770,12 @@ def _check_is_vsmbrl_zip(path: Any) -> None:
         if not path.exists() and path.with_suffix(".zip").exists():
             path = path.with_suffix(".zip")
         if not path.exists():
-            return  # SB3 raises its own FileNotFoundError
+            return {}  # SB3 raises its own FileNotFoundError
     try:
         with zipfile.ZipFile(path) as archive:
             data = json.loads(archive.read("data"))
     except (zipfile.BadZipFile, KeyError, ValueError, OSError):
-        return  # not a readable SB3 zip: SB3's own error says so
+        return {}  # not a readable SB3 zip: SB3's own error says so
     finally:
         if isinstance(path, io.IOBase) and path.seekable():
             path.seek(0)
@@ -784,3 +784,4 @@ def _check_is_vsmbrl_zip(path: Any) -> None:
             f"path: {path} is not a VSMBRL model (it has no planner settings: saved by another SB3 algorithm, e.g. "
             "SAC): load it with that algorithm's load()"
         )
+    return data
