@@ -103,6 +103,23 @@ def test_smoke_preset_end_to_end_then_resume(tmp_path, capsys):
     assert learn.main(["--preset", "smoke", "--out", str(out), "--workers", "1", "--no-aggregate"]) == 0
     assert f"{len(specs)} already finished, 0 to run" in capsys.readouterr().out
     assert stamps == {s.relpath: (out / s.relpath / "eval.csv").stat().st_mtime_ns for s in specs}
+    # sweep.json names the last command and keeps every earlier one that ran into the folder.
+    sweep = json.loads((out / "sweep.json").read_text())
+    assert sweep["command"].endswith("--no-aggregate") and sweep["runs"] == len(specs) and sweep["preset"] == "smoke"
+    assert [h["command"] for h in sweep["history"]] == [
+        f"python -m sb3_vsmbrl.benchmark learn --preset smoke --out {out} --workers 1",
+        f"python -m sb3_vsmbrl.benchmark learn --preset smoke --out {out} --workers 1 --no-aggregate",
+    ]
+
+
+def test_sweep_json_from_before_the_history_becomes_its_first_entry(tmp_path):
+    path = tmp_path / "sweep.json"
+    path.write_text(json.dumps({"command": "python -m sb3_vsmbrl.benchmark learn --preset cpu", "preset": "cpu", "runs": 70}))
+    learn._record_command(path, "python -m sb3_vsmbrl.benchmark learn --preset cpu --seeds 2", "cpu", 35)
+    sweep = json.loads(path.read_text())
+    assert sweep["command"].endswith("--seeds 2") and sweep["runs"] == 35
+    assert [(h["command"][-9:], h["runs"]) for h in sweep["history"]] == [("reset cpu", 70), ("--seeds 2", 35)]
+    assert "started_at" in sweep["history"][1]
 
 
 def test_changed_settings_rerun_and_failures_are_recorded(tmp_path, monkeypatch):

@@ -544,6 +544,27 @@ def _recorded(
     ]
 
 
+def _record_command(path: Path, command: str, preset: str, n_runs: int) -> None:
+    """Write ``sweep.json``: this command (``command``, ``preset``, ``runs``) and, in ``history``, every command
+    that ran into the folder, oldest first, so a later subset (``--envs``, ``--seeds``) does not hide the sweep it
+    adds to. A ``sweep.json`` written before the history existed becomes its first entry."""
+    entry = {"command": command, "preset": preset, "runs": n_runs, "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    history: list[dict[str, Any]] = []
+    if path.exists():
+        try:
+            old = json.loads(path.read_text())
+        except ValueError:
+            old = {}
+        if isinstance(old, dict):
+            earlier = old.get("history")
+            if isinstance(earlier, list):
+                history = [h for h in earlier if isinstance(h, dict)]
+            elif "command" in old:
+                history = [{k: old[k] for k in ("command", "preset", "runs") if k in old}]
+    record = {**{k: entry[k] for k in ("command", "preset", "runs")}, "history": [*history, entry]}
+    path.write_text(json.dumps(record, indent=2, sort_keys=True))
+
+
 def main(argv: list[str] | None = None) -> int:
     """``python -m sb3_vsmbrl.benchmark learn ...``; returns 1 when a run failed, 128 + N when signal N stopped it.
 
@@ -582,9 +603,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.aggregate_only:
         command = " ".join(["python -m sb3_vsmbrl.benchmark learn", *(sys.argv[1:] if argv is None else argv)])
         out.mkdir(parents=True, exist_ok=True)
-        (out / "sweep.json").write_text(
-            json.dumps({"command": command, "preset": preset.name, "runs": len(specs)}, indent=2, sort_keys=True)
-        )
+        _record_command(out / "sweep.json", command, preset.name, len(specs))
         start = time.perf_counter()
         try:
             status = run_sweep(specs, out, args.workers, args.threads, args.ray_address, checkpoints=args.checkpoints)
