@@ -17,6 +17,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_vsmbrl import VSMBRL
+from sb3_vsmbrl.envs import dense_eval_kwargs
 from sb3_vsmbrl.evaluation import PeriodicEvaluation
 
 
@@ -48,6 +49,12 @@ def plot_curve(rows: list[tuple[int, float, float]], title: str, path: Path) -> 
     plt.close(fig)
 
 
+def eval_vec_env(env_id: str, seed: int) -> Any:
+    """The demo's evaluation env: a sparse id (trained on the last step's reward) is evaluated on the dense reward,
+    as the paper reports it and as the benchmark does."""
+    return make_vec_env(env_id, n_envs=1, seed=seed, env_kwargs=dense_eval_kwargs(env_id))
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="InvertedPendulum-v5")
@@ -66,7 +73,7 @@ def main(argv: list[str] | None = None) -> None:
     out.mkdir(parents=True, exist_ok=True)
 
     env = make_vec_env(args.env, n_envs=1, seed=args.seed)
-    eval_env = make_vec_env(args.env, n_envs=1, seed=args.seed + 1000)
+    eval_env = eval_vec_env(args.env, args.seed + 1000)
     model = VSMBRL(
         "MlpPolicy",
         env,

@@ -14,3 +14,14 @@ def test_points_at_the_start_every_eval_freq_steps_and_at_the_end():
     points.clear()
     model.learn(20, callback=PeriodicEvaluation(lambda m: points.append(m.num_timesteps), 10))
     assert points == [0, 10, 20]
+
+
+def test_the_demo_evaluates_sparse_ids_on_the_dense_reward():
+    import numpy as np
+
+    from sb3_vsmbrl.demo import eval_vec_env
+
+    env = eval_vec_env("SparseInvertedDoublePendulum-v5", 0)
+    env.reset()
+    _, rewards, _, _ = env.step(np.zeros((1, 1), dtype=np.float32))
+    assert rewards[0] > 5  # the dense reward of a step upright (about 9.3), not the sparse 0 of a step that is not last
