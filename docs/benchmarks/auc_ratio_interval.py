@@ -3,9 +3,10 @@
     python docs/benchmarks/auc_ratio_interval.py FOLDER ENV METHOD [BASELINE] [--resamples N]
 
 Reads FOLDER/runs/ENV/{METHOD,BASELINE}/seed*/eval.csv (BASELINE defaults to ``sac``), computes each seed's AUC as
-summarise_learned.py does (mean evaluation return over the run, trapezoids), and prints the ratio of the two
-methods' mean AUCs with the 2.5 / 50 / 97.5 percentiles of that ratio when both methods' seeds are resampled with
-replacement (N = 20 000 resamples, seed 0), and the share of resamples at or above 1.3.
+the harness's table does (``sb3_vsmbrl.benchmark.report.normalized_auc``: the mean evaluation return over the run),
+and prints the ratio of the two methods' mean AUCs with the 2.5 / 50 / 97.5 percentiles of that ratio when both
+methods' seeds are resampled with replacement (N = 20 000 resamples, seed 0), and the share of resamples at or above
+1.3.
 """
 
 import argparse
@@ -15,12 +16,12 @@ import os
 
 import numpy as np
 
+from sb3_vsmbrl.benchmark.report import normalized_auc
+
 
 def auc(path: str) -> float:
     rows = list(csv.DictReader(open(path)))
-    t = np.array([float(r["timesteps"]) for r in rows])
-    y = np.array([float(r["return_mean"]) for r in rows])
-    return float(((y[1:] + y[:-1]) / 2 * np.diff(t)).sum() / (t[-1] - t[0]))
+    return normalized_auc(np.array([float(r["timesteps"]) for r in rows]), np.array([float(r["return_mean"]) for r in rows]))
 
 
 def main() -> None:
