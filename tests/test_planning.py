@@ -311,12 +311,13 @@ class RecordingLogger:
 
 @pytest.mark.parametrize("nan_candidates", [(), (1, 4), (0, 1, 2, 3, 4)])
 def test_plan_counters_and_logs_match_the_rollout(nan_candidates):
-    from sb3_vsmbrl.vsmbrl.diagnostics import PLAN_STATS, count_plan, log_plan
+    from sb3_vsmbrl.vsmbrl.diagnostics import PlanCounts, log_counts, log_plan
 
     gamma, s0 = 0.9, th.tensor([[0.0], [0.6]])
     plan = shoot(s0, LinearModel(nan_candidates=nan_candidates), fixed_policy, critic, value_sum, 5, 3, gamma, action_dim=1)
-    stats = dict.fromkeys(PLAN_STATS, 0)
-    fallbacks = count_plan(stats, plan, deterministic=True)
+    counts = PlanCounts({}, lazy=False)
+    fallbacks = counts.add(plan, deterministic=True)
+    stats = counts.counts
     n_invalid = 2 * len(nan_candidates)
     assert fallbacks == (2 if len(nan_candidates) == 5 else 0)
     assert stats == {
@@ -327,7 +328,8 @@ def test_plan_counters_and_logs_match_the_rollout(nan_candidates):
         "mean_overridden": int((plan.best != 0).sum()),
     }
     logger = RecordingLogger()
-    log_plan(logger, plan, 0.002, gamma, stats, {"val_mse": 0.5})
+    log_plan(logger, plan, 0.002, gamma, {"val_mse": 0.5})
+    log_counts(logger, stats)
     valid = np.array([s for row in plan.scores.tolist() for s in row if np.isfinite(s)])
     if len(valid):
         assert logger.means["planner/score_mean"] == [pytest.approx(valid.mean(), rel=1e-5)]
@@ -344,6 +346,26 @@ def test_plan_counters_and_logs_match_the_rollout(nan_candidates):
     }
     assert all(0.0 <= v[0] <= 1.0 for k, v in logger.means.items() if "disagree" in k)
     assert logger.values["planner/invalid_candidates"] == n_invalid and logger.values["dynamics/val_mse"] == 0.5
+
+
+@pytest.mark.parametrize("nan_candidates", [(), (1, 4), (0, 1, 2, 3, 4)])
+def test_lazy_plan_counts_add_up_on_the_device_and_equal_the_eager_ones(nan_candidates):
+    from sb3_vsmbrl.vsmbrl.diagnostics import PlanCounts
+
+    s0 = th.tensor([[0.0], [0.6]])
+    plans = [
+        shoot(s0 * k, LinearModel(nan_candidates=nan_candidates), fixed_policy, critic, value_sum, 5, 3, 0.9, action_dim=1)
+        for k in range(1, 6)
+    ]
+    eager, lazy = PlanCounts({}, lazy=False), PlanCounts({"calls": 7}, lazy=True, fold_every=3)
+    eager_fallbacks = sum(eager.add(plan, deterministic=i % 2 == 0) for i, plan in enumerate(plans))
+    lazy_fallbacks = [lazy.add(plan, deterministic=i % 2 == 0) for i, plan in enumerate(plans)]
+    # Nothing is read before the third plan; the third reads the three pending plans' counts at once.
+    assert lazy_fallbacks[:2] == [0, 0] and lazy.counts["fallbacks"] == (6 if len(nan_candidates) == 5 else 0)
+    assert lazy.counts["calls"] == 7 + 5 and lazy.counts["deterministic_plans"] == 6  # host counts: at once
+    lazy_fallbacks.append(lazy.fold())
+    assert sum(lazy_fallbacks) == eager_fallbacks and lazy.fold() == 0
+    assert {**lazy.counts, "calls": lazy.counts["calls"] - 7} == eager.counts
 
 
 @pytest.mark.parametrize("draws", [1, 3])

@@ -8,6 +8,7 @@ import torch as th
 from stable_baselines3 import SAC
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
+from torch.overrides import TorchFunctionMode
 
 from sb3_vsmbrl import VSMBRL
 
@@ -112,3 +113,44 @@ def test_diagnostics_reach_the_logger(tiny, tmp_path):
         "train/imagined_critic_loss",
     }
     assert expected <= set(header), expected - set(header)
+
+
+class HostReads(TorchFunctionMode):
+    """Records every torch call that copies a tensor's value to the host (on an accelerator: a sync)."""
+
+    READS = frozenset({"tolist", "item", "__int__", "__float__", "__bool__", "__index__", "nonzero", "numpy"})
+
+    def __init__(self):
+        super().__init__()
+        self.seen = []
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        name = getattr(func, "__name__", "")
+        if name in self.READS:
+            self.seen.append(name)
+        return func(*args, **(kwargs or {}))
+
+
+@pytest.mark.parametrize("deterministic", [True, False])
+def test_a_plan_reads_the_device_only_for_its_action(tiny, deterministic, monkeypatch):
+    """The path an agent off the CPU takes (counters left on the device, elites gathered instead of indexed): an
+    evaluation predict reads only its action; a training rollout's plan adds D1's row count and its logged figures."""
+    import sb3_vsmbrl.dynamics.ensemble
+
+    model = VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, **tiny)
+    model.learn(200)
+    model._plan_counts.lazy = True
+    monkeypatch.setattr(sb3_vsmbrl.dynamics.ensemble, "host_reads_free", lambda device: False)
+    obs = np.stack([model.observation_space.sample() for _ in range(2)])
+    calls = model.plan_stats["calls"]
+    with HostReads() as reads:
+        model.predict(obs, deterministic=deterministic)
+    assert reads.seen == ["numpy"]  # SB3's ``actions.cpu().numpy()``
+    model._collecting = True
+    try:
+        with HostReads() as reads:
+            model.predict(obs)
+    finally:
+        model._collecting = False
+    assert sorted(reads.seen) == ["nonzero", "numpy", "tolist"]
+    assert model.plan_stats["calls"] == calls + 2  # read now, once

@@ -175,7 +175,7 @@ class ProbabilisticEnsemble(nn.Module):
         per = M // G
         pick = (0.5 * (1.0 + th.erf(noise[:, 0] / math.sqrt(2.0))) * K).long().clamp_(0, K - 1)  # (G,) elite slot
         layers, per_elite, out_std = self._elite_layers()
-        if G == 1 and x.device.type == "cpu":
+        if G == 1 and host_reads_free(x.device):
             # One draw for every row (common noise, one env): the elite's own layers, plain matmuls.
             # (Reading the index is free on the CPU; on an accelerator the gather below avoids a sync.)
             elite = per_elite[int(pick[0])]
@@ -203,6 +203,11 @@ class ProbabilisticEnsemble(nn.Module):
         z = noise[:, 1:] if per == 1 else noise[:, 1:].unsqueeze(1).expand(G, per, -1).reshape(M, -1)  # (M, O)
         out = mean + (0.5 * self._bound_logvar(logvar)).exp() * out_std * z  # (M, O)
         return out[:, : self.obs_dim], out[:, self.obs_dim]
+
+
+def host_reads_free(device: th.device) -> bool:
+    """Whether reading a tensor's value on the host costs nothing (no wait for the device): on the CPU."""
+    return device.type == "cpu"
 
 
 def _note_fitted(module: ProbabilisticEnsemble, incompatible_keys: Any) -> None:

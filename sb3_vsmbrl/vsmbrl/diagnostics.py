@@ -20,28 +20,60 @@ def _read(tensors: dict[str, th.Tensor]) -> dict[str, Any]:
     return dict(zip(tensors, th.stack(list(tensors.values())).tolist(), strict=True))
 
 
-def count_plan(stats: dict[str, int], plan: Plan, deterministic: bool) -> int:
-    """Add one plan to the counters ``stats``.
+class PlanCounts:
+    """The planner's counters (:data:`PLAN_STATS`, host ints), one plan at a time.
 
-    :return: the plan's fallbacks (envs where no candidate was finite and the policy's own action was used)
+    ``calls`` and ``deterministic_plans`` are known on the host. The other three are sums over device tensors; with
+    ``lazy=False`` (the CPU, where reading is free) each plan's are read at once, otherwise they add up on the
+    device and are read by :meth:`fold` (when the counters are read, at training's log dumps, at ``save``, and at
+    least every ``fold_every`` plans), so a plan costs no read of the device besides its action.
     """
-    stats["calls"] += 1
-    counts = {"invalid_candidates": (~plan.valid).sum(), "fallbacks": plan.fallback.sum()}
-    if deterministic:
-        # How often the planner overrides the policy's own (mean) action, candidate 0 of a deterministic plan.
-        stats["deterministic_plans"] += int(plan.best.shape[0])
-        counts["mean_overridden"] = (plan.best != 0).sum()
-    values = _read(counts)
-    for key, value in values.items():
-        stats[key] += value
-    return values["fallbacks"]
+
+    def __init__(self, counts: dict[str, int], lazy: bool, fold_every: int = 1000) -> None:
+        self.counts: dict[str, int] = {**dict.fromkeys(PLAN_STATS, 0), **counts}
+        self.lazy = lazy
+        self.fold_every = fold_every
+        self._pending: th.Tensor | None = None  # (3,) int64 on the plans' device: invalid, fallbacks, overridden
+        self._pending_plans = 0
+
+    def add(self, plan: Plan, deterministic: bool) -> int:
+        """Count one plan.
+
+        :return: the fallbacks (envs where no candidate was finite and the policy's own action was used) read now:
+            this plan's and those pending before it, 0 while they stay on the device
+        """
+        self.counts["calls"] += 1
+        overridden = th.zeros((), dtype=th.long, device=plan.best.device)
+        if deterministic:
+            # How often the planner overrides the policy's own (mean) action, candidate 0 of a deterministic plan.
+            self.counts["deterministic_plans"] += int(plan.best.shape[0])
+            overridden = (plan.best != 0).sum()
+        counts = th.stack([(~plan.valid).sum(), plan.fallback.sum(), overridden])  # (3,)
+        self._pending = counts if self._pending is None else self._pending + counts
+        self._pending_plans += 1
+        if self.lazy and self._pending_plans < self.fold_every:
+            return 0
+        return self.fold()
+
+    def fold(self) -> int:
+        """Read the pending counts into :attr:`counts` (one read of the device).
+
+        :return: the fallbacks among them
+        """
+        if self._pending is None:
+            return 0
+        invalid, fallbacks, overridden = self._pending.tolist()
+        self._pending, self._pending_plans = None, 0
+        self.counts["invalid_candidates"] += invalid
+        self.counts["fallbacks"] += fallbacks
+        self.counts["mean_overridden"] += overridden
+        return fallbacks
 
 
-def log_plan(
-    logger: Any, plan: Plan, elapsed: float, gamma: float, stats: dict[str, int], model_diagnostics: dict[str, float]
-) -> None:
+def log_plan(logger: Any, plan: Plan, elapsed: float, gamma: float, model_diagnostics: dict[str, float]) -> None:
     """Record one training rollout's plan: its time, scores, distance from the policy's mean action and the
-    scorers' disagreement (averaged over the logging interval), the counters and the on-board model's diagnostics."""
+    scorers' disagreement (averaged over the logging interval) and the on-board model's diagnostics. (The counters
+    are recorded at each log dump, :func:`log_counts`.)"""
     logger.record("planner/active", 1.0)
     logger.record_mean("planner/time_ms", 1e3 * elapsed)
     n_valid = plan.valid.sum().to(plan.scores.dtype)
@@ -57,10 +89,14 @@ def log_plan(
         logger.record_mean("planner/score_std", values["score_std"])
     for key in figures:
         logger.record_mean(f"planner/{key}", values[key])
-    for key, count in stats.items():
-        logger.record(f"planner/{key}", count)
     for key, figure in model_diagnostics.items():
         logger.record(f"dynamics/{key}", figure)
+
+
+def log_counts(logger: Any, counts: dict[str, int]) -> None:
+    """Record the counters (cumulative since the agent was made) as ``planner/<counter>``."""
+    for key, count in counts.items():
+        logger.record(f"planner/{key}", count)
 
 
 def scorer_disagreement(plan: Plan, gamma: float) -> dict[str, th.Tensor]:

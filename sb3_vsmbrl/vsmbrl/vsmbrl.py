@@ -25,7 +25,7 @@ from sb3_vsmbrl.envs.termination import TerminationFn, get_termination_fn, nonde
 from sb3_vsmbrl.optim import fused_adam_supported
 from sb3_vsmbrl.planning import Plan, PolicyFn, ValueFn, shoot
 from sb3_vsmbrl.scoring import Scorer, get_scorer, reads_rewards
-from sb3_vsmbrl.vsmbrl.diagnostics import PLAN_STATS, count_plan, log_plan
+from sb3_vsmbrl.vsmbrl.diagnostics import PlanCounts, log_counts, log_plan
 from sb3_vsmbrl.vsmbrl.nets import PlannerNets
 from sb3_vsmbrl.vsmbrl.policies import MlpPolicy, PlannerPolicy
 
@@ -354,8 +354,9 @@ class VSMBRL(SAC):
         self._first_model_fit: int | None = getattr(self, "_first_model_fit", None)
         self._announced_ready: bool | None = None
         self._warned_fallback = False
-        # (a zip saved before a counter existed gets it at 0)
-        self.plan_stats: dict[str, int] = {**dict.fromkeys(PLAN_STATS, 0), **getattr(self, "plan_stats", {})}
+        self._planned_since_dump = False
+        # (a zip saved before a counter existed gets it at 0); off the CPU a plan's counts stay on the device until read
+        self._plan_counts = PlanCounts(self.__dict__.pop("plan_stats", {}), lazy=self.device.type != "cpu")
         self._fast_nets = PlannerNets()
         self._planner_policy = PlannerPolicy(self.policy, self._planned_actions)
         self._latest: dict[str, float] = {}
@@ -537,6 +538,40 @@ class VSMBRL(SAC):
             actions, state = self._planner_policy.predict(observation, state, episode_start, deterministic)
         return _finite_actions(actions), state
 
+    @property
+    def plan_stats(self) -> dict[str, int]:
+        """The planner's counters since the agent was made (saved with it): ``calls`` (plans made), the
+        ``invalid_candidates`` and ``fallbacks`` (envs where every candidate was invalid and the policy's own action
+        was used) among them, and of the ``deterministic_plans`` (one per env) those where the planner did not take
+        the policy's mean action (``mean_overridden``). Off the CPU, reading them reads the device once."""
+        self._warn_fallbacks(self._plan_counts.fold(), stacklevel=3)
+        return self._plan_counts.counts
+
+    def _warn_fallbacks(self, fallbacks: int, stacklevel: int) -> None:
+        if fallbacks and not self._warned_fallback:
+            self._warned_fallback = True
+            warnings.warn(
+                "VSMBRL: every candidate of a plan scored -inf or NaN (non-finite model outputs, Q-values or scores), "
+                "so the policy's own action was used; this is counted in planner/fallbacks and warned only once",
+                stacklevel=stacklevel,
+            )
+
+    def _log_plan_counts(self) -> None:
+        # The counters are cumulative, so one record per log dump says what one per plan did, reading nothing per plan.
+        if self._planned_since_dump:
+            log_counts(self.logger, self.plan_stats)
+            self._planned_since_dump = False
+
+    def dump_logs(self) -> None:
+        """SB3's log dump, the planner's counters recorded first."""
+        self._log_plan_counts()
+        super().dump_logs()
+
+    def _dump_logs(self) -> None:
+        """The same for SB3 < 2.6, where the dump had this name."""
+        self._log_plan_counts()
+        super()._dump_logs()
+
     def _planned_actions(self, obs: th.Tensor, deterministic: bool) -> th.Tensor:
         """(B, S) observations on ``self.device`` -> (B, A) planned actions in [-1, 1]; a training rollout's plan
         also feeds D1 and the logger."""
@@ -546,17 +581,12 @@ class VSMBRL(SAC):
             if self._collecting:
                 self._store_imagined(plan)
         elapsed = time.perf_counter() - start
-        if count_plan(self.plan_stats, plan, deterministic) and not self._warned_fallback:
-            self._warned_fallback = True
-            warnings.warn(
-                "VSMBRL: every candidate of a plan scored -inf or NaN (non-finite model outputs, Q-values or scores), "
-                "so the policy's own action was used; this is counted in planner/fallbacks and warned only once",
-                stacklevel=5,
-            )
+        self._warn_fallbacks(self._plan_counts.add(plan, deterministic), stacklevel=6)
         if self._collecting:
             self._announce(True)
             assert self.dynamics_model is not None
-            log_plan(self.logger, plan, elapsed, self.gamma, self.plan_stats, self.dynamics_model.diagnostics())
+            self._planned_since_dump = True
+            log_plan(self.logger, plan, elapsed, self.gamma, self.dynamics_model.diagnostics())
         return plan.actions
 
     def _store_imagined(self, plan: Plan) -> None:
@@ -724,16 +754,20 @@ class VSMBRL(SAC):
             "_fast_nets",
             "_planner_policy",
             "_warned_fallback",
+            "_planned_since_dump",
+            "_plan_counts",
             "_latest",
         ]
 
     def save(self, path: Any, exclude: Any = None, include: Any = None) -> None:
         # The training generator's state goes with the zip, so a resumed run draws what an uninterrupted one would.
         self._train_rng_state = self._train_generator.get_state()
+        self.__dict__["plan_stats"] = dict(self.plan_stats)  # saved under its own name, as a plain dict
         try:
             super().save(path, exclude=exclude, include=include)
         finally:
             del self._train_rng_state
+            del self.__dict__["plan_stats"]
 
     @classmethod
     def load(cls: type[SelfVSMBRL], path: Any, env: GymEnv | None = None, **kwargs: Any) -> SelfVSMBRL:  # type: ignore[override]
