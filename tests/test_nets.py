@@ -169,3 +169,41 @@ def test_deep_copies_and_unpickled_agents_plan_with_their_own_networks(tiny):
             assert th.allclose(critics_fn(obs, actions), _modules(twin)[1](obs, actions), atol=1e-5)
             assert th.allclose(actor_fn(obs)[0], _modules(twin)[0](obs)[0], atol=1e-6)
             assert not th.allclose(critics_fn(obs, actions), _modules(model)[1](obs, actions), atol=1e-3)
+
+
+def _autograd_critic_step(critic, obs, actions, target):
+    """SAC's critic loss and its gradients, by autograd (what ``VSMBRL._train_critic_imagined`` did before)."""
+    from torch.nn import functional as F
+
+    critic.optimizer.zero_grad()
+    loss = 0.5 * th.stack([F.mse_loss(q, target) for q in critic(obs, actions)]).sum()
+    loss.backward()
+    return loss.detach(), [p.grad.clone() for p in critic.parameters()]
+
+
+@pytest.mark.parametrize("batch, policy_kwargs", [(32, dict(net_arch=[16, 8])), (37, dict(net_arch=[24], n_critics=3))])
+def test_critic_regression_gives_autograds_loss_and_gradients_to_the_bit(batch, policy_kwargs, tiny):
+    from sb3_vsmbrl.vsmbrl.nets import CriticRegression
+
+    model = VSMBRL("MlpPolicy", "Pendulum-v1", **{**tiny, "policy_kwargs": policy_kwargs}, seed=0)
+    regression = CriticRegression(model.critic)
+    generator = th.Generator().manual_seed(1)
+    for _ in range(2):
+        obs, actions = th.randn(batch, 3, generator=generator), th.rand(batch, 1, generator=generator) * 2 - 1
+        target = 10 * th.randn(batch, 1, generator=generator)
+        ref_loss, ref_grads = _autograd_critic_step(model.critic, obs, actions, target)
+        model.critic.optimizer.zero_grad()  # no .grad at all: the hand-written pass makes them
+        loss = regression(obs, actions, target)
+        assert th.equal(loss, ref_loss)
+        assert all(th.equal(p.grad, g) for p, g in zip(model.critic.parameters(), ref_grads, strict=True))
+        model.critic.optimizer.step()  # the weights move; the next round must see them
+
+
+def test_critic_regression_refuses_other_activations_and_vsmbrl_keeps_autograd_there(tiny):
+    from sb3_vsmbrl.vsmbrl.nets import CriticRegression
+
+    model = VSMBRL("MlpPolicy", "Pendulum-v1", **{**tiny, "policy_kwargs": dict(net_arch=[16], activation_fn=nn.Tanh)})
+    with pytest.raises(TypeError, match="ReLU"):
+        CriticRegression(model.critic)
+    model.learn(200)  # past the model's first fit: the imagined updates run, through autograd
+    assert model.training_diagnostics()["imagined_critic_loss"] > 0

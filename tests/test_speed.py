@@ -50,9 +50,15 @@ def test_speed_benchmark_writes_finite_figures(tmp_path):
     assert "== deterministic" in (tmp_path / "predict_profile.txt").read_text()
     ab = result["critic_ab"]
     assert ab["q_max_abs_diff"] < 1e-5
-    assert all(ab[k]["median_ratio"] > 0 for k in ("critic_update", "imagined_loop"))
+    assert all(ab[k]["median_ratio"] > 0 for k in ("critic_update", "imagined_loop", "imagined_loop_hand"))
     table = (tmp_path / "speed.md").read_text()
-    assert "ratio to SAC" in table and "predict() latency" in table and "floor" in table and "Stacked twin critic" in table
+    assert (
+        "ratio to SAC" in table
+        and "predict() latency" in table
+        and "floor" in table
+        and "Stacked twin critic" in table
+        and "by hand" in table
+    )
 
 
 def _flops(fn) -> int:

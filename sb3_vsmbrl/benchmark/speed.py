@@ -38,7 +38,8 @@ Latency: the median wall time of ``predict()`` over repeated calls for each (N, 
 stochastic, then a cProfile of predict at N = 4, H = 4 on one env and a count of the torch operators it runs.
 
 Critic A/B: SB3's ``ContinuousCritic`` against a stacked twin critic (:class:`StackedTwinCritic`, one batched matmul
-per layer for all Q-nets), for one SAC critic update and for VSMBRL's imagined-update loop, in interleaved rounds.
+per layer for all Q-nets), for one SAC critic update and for VSMBRL's imagined-update loop, in interleaved rounds;
+in the same rounds, the loop with its gradient by autograd against by hand (``CriticRegression``, the default).
 
 Time to a return (``--from-sweep DIR``): the training seconds each VSMBRL method of a sweep folder needs to first
 reach SAC's final return of the same budget.
@@ -770,15 +771,21 @@ def critic_ab(env_id: str, device: str, seed: int, rounds: int = 15) -> dict[str
         th.randn(n, device=device), th.zeros(n, device=device),
     )  # fmt: skip
 
-    def loop(critic: nn.Module, critic_target: nn.Module) -> Callable[[], None]:
+    def loop(critic: nn.Module, critic_target: nn.Module, hand: bool = False) -> Callable[[], None]:
         def run() -> None:
             model.critic, model.critic_target = critic, critic_target  # type: ignore[assignment]
+            if hand:
+                model.__dict__.pop("_critic_regression", None)  # the agent's own choice: by hand, for SB3's MLP
+            else:
+                model._critic_regression = lambda: None  # type: ignore[method-assign]  # autograd
             model._train_critic_imagined(per_step, b)
 
         return run
 
-    looped = _interleaved({"sb3": loop(sb3, sb3_target), "stacked": loop(stacked, stacked_target)}, rounds, 3)
+    arms = {"sb3": loop(sb3, sb3_target), "stacked": loop(stacked, stacked_target), "sb3_hand": loop(sb3, sb3_target, True)}
+    looped = _interleaved(arms, rounds, 3)
     model.critic, model.critic_target = sb3, sb3_target
+    model.__dict__.pop("_critic_regression", None)
     return {
         "env_id": env_id,
         "batch": b,
@@ -787,6 +794,7 @@ def critic_ab(env_id: str, device: str, seed: int, rounds: int = 15) -> dict[str
         "q_max_abs_diff": q_gap,
         "critic_update": _ab_summary(single, "sb3", "stacked"),
         "imagined_loop": _ab_summary(looped, "sb3", "stacked"),
+        "imagined_loop_hand": _ab_summary(looped, "sb3", "sb3_hand"),
         "rounds": rounds,
     }
 
@@ -1005,7 +1013,7 @@ def markdown(result: dict[str, Any]) -> str:
         lines.append("")
     if "critic_ab" in result:
         ab = result["critic_ab"]
-        one, loop = ab["critic_update"], ab["imagined_loop"]
+        one, loop, hand = ab["critic_update"], ab["imagined_loop"], ab["imagined_loop_hand"]
         lines += [
             f"**Stacked twin critic against SB3's** ({ab['env_id']} dims, batch {ab['batch']}, {ab['rounds']} interleaved "
             f"rounds; Q-values equal to {ab['q_max_abs_diff']:.1e})",
@@ -1017,6 +1025,10 @@ def markdown(result: dict[str, Any]) -> str:
             f"| `_train_critic_imagined`, {ab['imagined_updates']} updates | {loop['sb3_ms']:.2f} | {loop['stacked_ms']:.2f} "
             "| "
             f"{loop['median_ratio']:.2f} |",
+            "",
+            f"**The imagined updates' gradient by hand against autograd** (the same loop and rounds, SB3's critic; "
+            f"`CriticRegression`, the same bits): autograd {hand['sb3_ms']:.2f} ms, by hand {hand['sb3_hand_ms']:.2f} ms, "
+            f"median ratio {hand['median_ratio']:.2f}.",
             "",
         ]
     if "time_to_return" in result:

@@ -137,6 +137,52 @@ class FastCritics:
         return h.squeeze(-1)  # (C, M)
 
 
+class CriticRegression:
+    """SAC's critic loss ``0.5 * sum_c mse(Q_c(s, a), y)`` and its gradient, written into each parameter's ``.grad``
+    without autograd, for SB3's MLP critics with ReLU hidden layers (the default).
+
+    Each Q-net's forward keeps its activations; the backward is the chain rule by hand: per layer, the weight
+    gradient ``g.T @ h``, the bias gradient ``g.sum(0)`` and, below the top, ``relu'(h) * (g @ W)``, with the ops
+    autograd runs for ``F.linear`` and ``F.relu``, so the gradients equal ``loss.backward()``'s to the bit (tested).
+    No graph is recorded or walked: at the imagined updates' batch of 256 this saves what autograd's bookkeeping costs
+    (measured in docs/benchmarks.md). Other architectures raise TypeError and keep autograd.
+    """
+
+    def __init__(self, critic: ContinuousCritic) -> None:
+        if not isinstance(critic, ContinuousCritic) or not isinstance(critic.features_extractor, FlattenExtractor):
+            raise TypeError("not an MLP critic")  # (a FlattenExtractor has no parameters of its own)
+        self.nets: list[list[nn.Linear]] = []
+        for q_net in critic.q_networks:
+            layers = _mlp_layers(q_net)
+            if layers is None or layers[-1][1] is not None or any(act is not F.relu for _, act in layers[:-1]):
+                raise TypeError("not an MLP critic with ReLU hidden layers")
+            self.nets.append([lin for lin, _ in layers])
+
+    @th.no_grad()
+    def __call__(self, obs: th.Tensor, actions: th.Tensor, target: th.Tensor) -> th.Tensor:
+        """(b, S), (b, A), (b, 1) -> the 0-d loss; each Q-net's parameters get their ``.grad``."""
+        x = th.cat([obs if obs.dtype == th.float32 else obs.float(), actions], dim=1)  # (b, S + A)
+        losses = []
+        for linears in self.nets:
+            inputs = [x]  # the input of each layer: x, then the hidden activations, each (b, hidden)
+            for linear in linears[:-1]:
+                inputs.append(F.relu(F.linear(inputs[-1], linear.weight, linear.bias)))
+            q = F.linear(inputs[-1], linears[-1].weight, linears[-1].bias)  # (b, 1)
+            losses.append(F.mse_loss(q, target))
+            # d(0.5 * mse)/dq, in autograd's order: mse's 2 / b, then the 0.5 of the sum.
+            grad = (q - target).mul(2.0 / q.numel()).mul_(0.5)  # (b, 1)
+            for depth in range(len(linears) - 1, -1, -1):
+                linear, h = linears[depth], inputs[depth]
+                for param in (linear.weight, linear.bias):
+                    if param.grad is None:
+                        param.grad = th.empty_like(param)
+                th.mm(grad.t(), h, out=linear.weight.grad)
+                th.sum(grad, 0, out=linear.bias.grad)
+                if depth > 0:
+                    grad = th.ops.aten.threshold_backward(grad.mm(linear.weight), h, 0)  # relu' at the layer below
+        return 0.5 * th.stack(losses).sum()
+
+
 class PlannerNets:
     """The planner's forward passes of an agent's actor and critic: :class:`FastActor` and :class:`FastCritics` for
     SB3's MLPs, the modules themselves otherwise. Built on the first :meth:`get` and again whenever the actor, the

@@ -26,7 +26,7 @@ from sb3_vsmbrl.optim import fused_adam_supported
 from sb3_vsmbrl.planning import Plan, PolicyFn, ValueFn, shoot
 from sb3_vsmbrl.scoring import Scorer, get_scorer, reads_rewards
 from sb3_vsmbrl.vsmbrl.diagnostics import PlanCounts, log_counts, log_plan
-from sb3_vsmbrl.vsmbrl.nets import PlannerNets
+from sb3_vsmbrl.vsmbrl.nets import CriticRegression, PlannerNets
 from sb3_vsmbrl.vsmbrl.policies import MlpPolicy, PlannerPolicy
 
 SelfVSMBRL = TypeVar("SelfVSMBRL", bound="VSMBRL")
@@ -689,6 +689,14 @@ class VSMBRL(SAC):
             return round(per_step * gradient_steps * share)
         return per_step * gradient_steps
 
+    def _critic_regression(self) -> CriticRegression | None:
+        """The critic loss's gradient by hand for SB3's ReLU MLP critics (the same bits as autograd, without its
+        bookkeeping), None where autograd must do it (other critics)."""
+        try:
+            return CriticRegression(self.critic)
+        except TypeError:
+            return None
+
     def _train_critic_imagined(self, n_updates: int, batch_size: int) -> None:
         """``n_updates`` critic-only SAC updates on D1 (paper §III-B); targets use the model's reward and termination.
 
@@ -709,13 +717,17 @@ class VSMBRL(SAC):
             next_q = th.cat(self.critic_target(data.next_observations, next_actions), dim=1)
             next_q = next_q.min(dim=1, keepdim=True).values - ent_coef * next_log_prob.reshape(-1, 1)
             targets = data.rewards + (1 - data.dones) * self.gamma * next_q  # (n_updates * b, 1)
+        regression = self._critic_regression()
         losses = th.zeros(n_updates, device=self.device)  # read once, after the last update
         for i in range(n_updates):
             batch = slice(i * batch_size, (i + 1) * batch_size)
-            current = self.critic(data.observations[batch], data.actions[batch])
-            loss = 0.5 * th.stack([F.mse_loss(q, targets[batch]) for q in current]).sum()
-            self.critic.optimizer.zero_grad()
-            loss.backward()
+            if regression is not None:
+                loss = regression(data.observations[batch], data.actions[batch], targets[batch])
+            else:
+                current = self.critic(data.observations[batch], data.actions[batch])
+                loss = 0.5 * th.stack([F.mse_loss(q, targets[batch]) for q in current]).sum()
+                self.critic.optimizer.zero_grad()
+                loss.backward()
             self.critic.optimizer.step()
             losses[i] = loss.detach()
         self._latest["imagined_critic_loss"] = float(losses.mean())
