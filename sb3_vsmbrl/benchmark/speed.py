@@ -39,7 +39,8 @@ stochastic, then a cProfile of predict at N = 4, H = 4 on one env and a count of
 
 Critic A/B: SB3's ``ContinuousCritic`` against a stacked twin critic (:class:`StackedTwinCritic`, one batched matmul
 per layer for all Q-nets), for one SAC critic update and for VSMBRL's imagined-update loop, in interleaved rounds;
-in the same rounds, the loop with its gradient by autograd against by hand (``CriticRegression``, the default).
+then the loop with its gradient by autograd against by hand (``CriticRegression``, the default), in 10x as many
+alternated rounds of one call each.
 
 Time to a return (``--from-sweep DIR``): the training seconds each VSMBRL method of a sweep folder needs to first
 reach SAC's final return of the same budget.
@@ -782,8 +783,9 @@ def critic_ab(env_id: str, device: str, seed: int, rounds: int = 15) -> dict[str
 
         return run
 
-    arms = {"sb3": loop(sb3, sb3_target), "stacked": loop(stacked, stacked_target), "sb3_hand": loop(sb3, sb3_target, True)}
-    looped = _interleaved(arms, rounds, 3)
+    looped = _interleaved({"sb3": loop(sb3, sb3_target), "stacked": loop(stacked, stacked_target)}, rounds, 3)
+    # By hand against autograd: a gap of about a tenth, so many short rounds, one loop each, alternated.
+    by_hand = _interleaved({"sb3": loop(sb3, sb3_target), "sb3_hand": loop(sb3, sb3_target, True)}, 10 * rounds, 1)
     model.critic, model.critic_target = sb3, sb3_target
     model.__dict__.pop("_critic_regression", None)
     return {
@@ -794,7 +796,7 @@ def critic_ab(env_id: str, device: str, seed: int, rounds: int = 15) -> dict[str
         "q_max_abs_diff": q_gap,
         "critic_update": _ab_summary(single, "sb3", "stacked"),
         "imagined_loop": _ab_summary(looped, "sb3", "stacked"),
-        "imagined_loop_hand": _ab_summary(looped, "sb3", "sb3_hand"),
+        "imagined_loop_hand": _ab_summary(by_hand, "sb3", "sb3_hand"),
         "rounds": rounds,
     }
 
@@ -1026,7 +1028,8 @@ def markdown(result: dict[str, Any]) -> str:
             "| "
             f"{loop['median_ratio']:.2f} |",
             "",
-            f"**The imagined updates' gradient by hand against autograd** (the same loop and rounds, SB3's critic; "
+            f"**The imagined updates' gradient by hand against autograd** (`_train_critic_imagined`, "
+            f"{ab['imagined_updates']} updates, SB3's critic, {10 * ab['rounds']} alternated rounds of one call; "
             f"`CriticRegression`, the same bits): autograd {hand['sb3_ms']:.2f} ms, by hand {hand['sb3_hand_ms']:.2f} ms, "
             f"median ratio {hand['median_ratio']:.2f}.",
             "",
