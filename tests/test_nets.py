@@ -207,3 +207,27 @@ def test_critic_regression_refuses_other_activations_and_vsmbrl_keeps_autograd_t
         CriticRegression(model.critic)
     model.learn(200)  # past the model's first fit: the imagined updates run, through autograd
     assert model.training_diagnostics()["imagined_critic_loss"] > 0
+
+
+def test_critic_regression_refuses_what_autograd_would_treat_otherwise(tiny):
+    from stable_baselines3.common.torch_layers import FlattenExtractor
+
+    from sb3_vsmbrl.vsmbrl.nets import CriticRegression
+
+    class Scaled(FlattenExtractor):
+        def forward(self, obs):
+            return 10.0 * super().forward(obs)
+
+    model = VSMBRL(
+        "MlpPolicy", "Pendulum-v1", **{**tiny, "policy_kwargs": dict(net_arch=[16], features_extractor_class=Scaled)}
+    )
+    with pytest.raises(TypeError, match="MLP critic"):
+        CriticRegression(model.critic)  # a subclass's forward would be skipped
+    for change in (lambda p: p.requires_grad_(False), lambda p: p.register_hook(lambda g: 2 * g)):
+        model = VSMBRL("MlpPolicy", "Pendulum-v1", **tiny)
+        change(model.critic.qf0[0].weight)
+        with pytest.raises(TypeError, match="frozen or has a gradient hook"):
+            CriticRegression(model.critic)
+    frozen = model.critic.qf1[0].weight.requires_grad_(False).detach().clone()
+    model.learn(200)  # the imagined updates fall back to autograd, which leaves the frozen layer as it was
+    assert th.equal(model.critic.qf1[0].weight, frozen) and model.training_diagnostics()["imagined_critic_loss"] > 0

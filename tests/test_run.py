@@ -9,6 +9,7 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 from torch.overrides import TorchFunctionMode
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from sb3_vsmbrl import VSMBRL
 
@@ -115,20 +116,89 @@ def test_diagnostics_reach_the_logger(tiny, tmp_path):
     assert expected <= set(header), expected - set(header)
 
 
-class HostReads(TorchFunctionMode):
-    """Records every torch call that copies a tensor's value to the host (on an accelerator: a sync)."""
+def test_counters_reach_every_log_dump_a_callback_makes_too(tiny, tmp_path):
+    import csv
 
-    READS = frozenset({"tolist", "item", "__int__", "__float__", "__bool__", "__index__", "nonzero", "numpy"})
+    from stable_baselines3.common.callbacks import EvalCallback
+    from stable_baselines3.common.logger import configure
+
+    model = VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, **tiny)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(
+        420, log_interval=1, callback=EvalCallback(make_vec_env("Pendulum-v1", seed=0), eval_freq=150, n_eval_episodes=1)
+    )
+    rows = list(csv.DictReader(open(tmp_path / "progress.csv")))
+    evals = [row for row in rows if row.get("eval/mean_reward")]
+    assert len(evals) == 2 and all(row["planner/calls"] for row in evals)  # EvalCallback's own dumps
+
+
+class HostReads(TorchFunctionMode):
+    """Records the torch calls that copy a tensor's value to the host (on an accelerator: a sync), at two levels:
+    the Python-level reads (``tolist``, ``int(t)``, ``if t:``, ``.numpy()`` ...) and, through :class:`_SyncingOps`,
+    the operators whose output size depends on the values (``nonzero``, boolean-mask indexing, ``masked_select``,
+    ``unique`` ...) or that return a Python scalar."""
+
+    READS = frozenset({"tolist", "item", "__int__", "__float__", "__bool__", "__index__", "numpy"})
 
     def __init__(self):
         super().__init__()
         self.seen = []
+        self._ops = _SyncingOps(self.seen)
+
+    def __enter__(self):
+        self._ops.__enter__()
+        return super().__enter__()
+
+    def __exit__(self, *exc):
+        super().__exit__(*exc)
+        self._ops.__exit__(*exc)
 
     def __torch_function__(self, func, types, args=(), kwargs=None):
         name = getattr(func, "__name__", "")
         if name in self.READS:
             self.seen.append(name)
         return func(*args, **(kwargs or {}))
+
+
+class _SyncingOps(TorchDispatchMode):
+    OPS = frozenset(
+        {"nonzero", "masked_select", "unique", "_unique", "_unique2", "unique_consecutive", "unique_dim", "bincount",
+         "histc", "_local_scalar_dense", "is_nonzero", "equal", "allclose", "masked_scatter", "argwhere"}
+    )  # fmt: skip
+
+    def __init__(self, seen):
+        super().__init__()
+        self.seen = seen
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        name = func.__name__.split(".")[0]
+        indices = args[1] if name.startswith("index") and len(args) > 1 and isinstance(args[1], (list, tuple)) else ()
+        if name in self.OPS:
+            self.seen.append(f"aten.{name}")
+        elif name == "repeat_interleave" and isinstance(args[0], th.Tensor) and len(args) == 1:
+            self.seen.append("aten.repeat_interleave(counts)")  # the repeats as a tensor: the output size is a read
+        elif any(isinstance(i, th.Tensor) and i.dtype == th.bool for i in indices):
+            self.seen.append(f"aten.{name}(bool mask)")
+        return func(*args, **(kwargs or {}))
+
+
+def test_host_reads_sees_each_kind_of_read():
+    x = th.arange(-3.0, 5.0)
+    with HostReads() as reads:
+        x[x > 0], th.masked_select(x, x > 0), th.unique(x), x.repeat_interleave(th.ones(8, dtype=th.long))
+        bool((x > 0).any()), x.tolist(), x.numpy(), x.nonzero()
+        x.repeat_interleave(2), x[1:3] * 2  # no reads: a fixed repeat count, a slice
+    assert reads.seen == [
+        "aten.index(bool mask)",
+        "aten.masked_select",
+        "aten._unique2",
+        "aten.repeat_interleave(counts)",
+        "__bool__",
+        "aten._local_scalar_dense",  # (the same read, seen at both levels)
+        "tolist",
+        "numpy",
+        "aten.nonzero",
+    ]
 
 
 @pytest.mark.parametrize("deterministic", [True, False])
@@ -152,5 +222,5 @@ def test_a_plan_reads_the_device_only_for_its_action(tiny, deterministic, monkey
             model.predict(obs)
     finally:
         model._collecting = False
-    assert sorted(reads.seen) == ["nonzero", "numpy", "tolist"]
+    assert sorted(reads.seen) == ["aten.nonzero", "numpy", "tolist"]
     assert model.plan_stats["calls"] == calls + 2  # read now, once

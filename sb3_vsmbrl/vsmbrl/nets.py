@@ -63,7 +63,9 @@ class FastActor:
         layers = _mlp_layers(actor.latent_pi)
         if (
             actor.use_sde
-            or not isinstance(actor.features_extractor, FlattenExtractor)
+            # exactly SB3's classes: a subclass may change ``forward``, which this does not call
+            or type(actor) is not Actor
+            or type(actor.features_extractor) is not FlattenExtractor
             or layers is None
             or not isinstance(actor.mu, nn.Linear)
             or not isinstance(actor.log_std, nn.Linear)
@@ -96,7 +98,8 @@ class FastCritics:
     """(M, S), (M, A) -> (C, M) the C critics' Q-values: ``ContinuousCritic.forward`` for MLP critics."""
 
     def __init__(self, critic: ContinuousCritic) -> None:
-        if not isinstance(critic.features_extractor, FlattenExtractor):
+        # Exactly SB3's classes: a subclass may change ``forward``, which this does not call.
+        if type(critic) is not ContinuousCritic or type(critic.features_extractor) is not FlattenExtractor:
             raise TypeError("not an MLP critic")
         nets: list[Layers] = []
         for q_net in critic.q_networks:
@@ -149,7 +152,8 @@ class CriticRegression:
     """
 
     def __init__(self, critic: ContinuousCritic) -> None:
-        if not isinstance(critic, ContinuousCritic) or not isinstance(critic.features_extractor, FlattenExtractor):
+        # Exactly SB3's classes: a subclass may change ``forward``, which this never calls.
+        if type(critic) is not ContinuousCritic or type(critic.features_extractor) is not FlattenExtractor:
             raise TypeError("not an MLP critic")  # (a FlattenExtractor has no parameters of its own)
         self.nets: list[list[nn.Linear]] = []
         for q_net in critic.q_networks:
@@ -157,6 +161,10 @@ class CriticRegression:
             if layers is None or layers[-1][1] is not None or any(act is not F.relu for _, act in layers[:-1]):
                 raise TypeError("not an MLP critic with ReLU hidden layers")
             self.nets.append([lin for lin, _ in layers])
+        # Autograd leaves frozen parameters without a gradient and runs gradient hooks; this would do neither.
+        params = [p for linears in self.nets for lin in linears for p in (lin.weight, lin.bias)]
+        if any(not p.requires_grad or p._backward_hooks for p in params):
+            raise TypeError("a critic parameter is frozen or has a gradient hook")
 
     @th.no_grad()
     def __call__(self, obs: th.Tensor, actions: th.Tensor, target: th.Tensor) -> th.Tensor:

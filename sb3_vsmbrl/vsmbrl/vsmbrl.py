@@ -557,7 +557,9 @@ class VSMBRL(SAC):
             )
 
     def _log_plan_counts(self) -> None:
-        # The counters are cumulative, so one record per log dump says what one per plan did, reading nothing per plan.
+        # Off the CPU the counters reach the logger here, once per log dump: they are cumulative, so one record per dump
+        # says what one per plan did, with no read of the device per plan. (Dumps by callbacks, EvalCallback's, lack
+        # them there.)
         if self._planned_since_dump:
             log_counts(self.logger, self.plan_stats)
             self._planned_since_dump = False
@@ -585,8 +587,11 @@ class VSMBRL(SAC):
         if self._collecting:
             self._announce(True)
             assert self.dynamics_model is not None
-            self._planned_since_dump = True
             log_plan(self.logger, plan, elapsed, self.gamma, self.dynamics_model.diagnostics())
+            if self._plan_counts.lazy:
+                self._planned_since_dump = True  # recorded at the next log dump, read from the device then
+            else:
+                log_counts(self.logger, self._plan_counts.counts)  # read already: every dump has them (EvalCallback's too)
         return plan.actions
 
     def _store_imagined(self, plan: Plan) -> None:
