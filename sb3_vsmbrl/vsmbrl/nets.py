@@ -56,6 +56,19 @@ def _mlp_layers(net: nn.Module) -> Layers | None:
     return layers
 
 
+def _critic_nets(critic: ContinuousCritic) -> list[Layers]:
+    """SB3's MLP twin critic -> each Q-net's [(linear, act)]; TypeError for anything else.
+
+    Exactly SB3's classes: a subclass may change ``forward``, which the plain-tensor passes do not call.
+    """
+    if type(critic) is not ContinuousCritic or type(critic.features_extractor) is not FlattenExtractor:
+        raise TypeError("not an MLP critic")  # (a FlattenExtractor has no parameters of its own)
+    nets = [_mlp_layers(q_net) for q_net in critic.q_networks]
+    if any(layers is None for layers in nets):
+        raise TypeError("not an MLP critic")
+    return nets  # type: ignore[return-value]  # no None left
+
+
 class FastActor:
     """(M, S) -> (mean, log_std), each (M, A): ``Actor.get_action_dist_params`` for MLP actors."""
 
@@ -98,15 +111,7 @@ class FastCritics:
     """(M, S), (M, A) -> (C, M) the C critics' Q-values: ``ContinuousCritic.forward`` for MLP critics."""
 
     def __init__(self, critic: ContinuousCritic) -> None:
-        # Exactly SB3's classes: a subclass may change ``forward``, which this does not call.
-        if type(critic) is not ContinuousCritic or type(critic.features_extractor) is not FlattenExtractor:
-            raise TypeError("not an MLP critic")
-        nets: list[Layers] = []
-        for q_net in critic.q_networks:
-            layers = _mlp_layers(q_net)
-            if layers is None:
-                raise TypeError("not an MLP critic")
-            nets.append(layers)
+        nets = _critic_nets(critic)
         if len({tuple((lin.weight.shape, act) for lin, act in n) for n in nets}) != 1:
             raise TypeError("critics of different shapes")
         self.acts = [act for _, act in nets[0]]
@@ -152,13 +157,9 @@ class CriticRegression:
     """
 
     def __init__(self, critic: ContinuousCritic) -> None:
-        # Exactly SB3's classes: a subclass may change ``forward``, which this never calls.
-        if type(critic) is not ContinuousCritic or type(critic.features_extractor) is not FlattenExtractor:
-            raise TypeError("not an MLP critic")  # (a FlattenExtractor has no parameters of its own)
         self.nets: list[list[nn.Linear]] = []
-        for q_net in critic.q_networks:
-            layers = _mlp_layers(q_net)
-            if layers is None or layers[-1][1] is not None or any(act is not F.relu for _, act in layers[:-1]):
+        for layers in _critic_nets(critic):
+            if layers[-1][1] is not None or any(act is not F.relu for _, act in layers[:-1]):
                 raise TypeError("not an MLP critic with ReLU hidden layers")
             self.nets.append([lin for lin, _ in layers])
         # Autograd leaves frozen parameters without a gradient and runs gradient hooks; this would do neither.

@@ -21,6 +21,7 @@ from torch.nn import functional as F
 from sb3_vsmbrl.buffers import ImaginedReplayBuffer
 from sb3_vsmbrl.dynamics import DYNAMICS
 from sb3_vsmbrl.dynamics.base import OnboardModel, check_kwargs, is_int, resolved_kwargs
+from sb3_vsmbrl.dynamics.ensemble import host_reads_free
 from sb3_vsmbrl.envs.termination import TerminationFn, get_termination_fn, nondefault_kwargs
 from sb3_vsmbrl.optim import fused_adam_supported
 from sb3_vsmbrl.planning import Plan, PolicyFn, ValueFn, shoot
@@ -356,7 +357,7 @@ class VSMBRL(SAC):
         self._warned_fallback = False
         self._planned_since_dump = False
         # (a zip saved before a counter existed gets it at 0); off the CPU a plan's counts stay on the device until read
-        self._plan_counts = PlanCounts(self.__dict__.pop("plan_stats", {}), lazy=self.device.type != "cpu")
+        self._plan_counts = PlanCounts(self.__dict__.pop("plan_stats", {}), lazy=not host_reads_free(self.device))
         self._fast_nets = PlannerNets()
         self._planner_policy = PlannerPolicy(self.policy, self._planned_actions)
         self._latest: dict[str, float] = {}
