@@ -98,6 +98,8 @@ def test_dynamics_kwargs_of_the_wrong_model_are_named():
         (dict(critic_margin="1"), "critic_margin"),
         (dict(eval_n_trajectories=0), "eval_n_trajectories"),
         (dict(eval_n_trajectories=1.5), "eval_n_trajectories"),
+        (dict(eval_horizon=-1), "eval_horizon"),
+        (dict(eval_horizon="8"), "eval_horizon"),
         (dict(dynamics_kwargs=dict(hidden_size=0)), "hidden_size"),
         (dict(dynamics_kwargs=dict(learning_rate=-1e-3)), "learning_rate"),
         (dict(dynamics_kwargs=dict(max_train_samples=0)), "max_train_samples"),

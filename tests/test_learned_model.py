@@ -216,6 +216,28 @@ def test_eval_n_trajectories_widens_deterministic_plans_only(tiny, tmp_path):
         VSMBRL.load(tmp_path / "m", eval_n_trajectories=0)
 
 
+def test_eval_horizon_lengthens_deterministic_plans_only(tiny, tmp_path):
+    model = VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, **tiny).learn(200)
+    model.save(tmp_path / "m")
+    far = VSMBRL.load(tmp_path / "m", eval_horizon=5)
+    obs = th.tensor([[0.1, 0.9, -0.4], [1.0, 0.0, 2.0]])
+    plan = far.plan(obs, deterministic=True)
+    assert plan.rollout.obs.shape[:3] == (6, 2, tiny["n_trajectories"])  # H + 1 = 6 (state, action) pairs
+    # The same deterministic plan as a model loaded with horizon=5: eval_horizon only picks the plan's H.
+    same = VSMBRL.load(tmp_path / "m", horizon=5).plan(obs, deterministic=True)
+    assert th.equal(plan.actions, same.actions) and th.equal(plan.scores, same.scores)
+    far._train_generator.set_state(model._train_generator.get_state())
+    a, b = model.plan(obs), far.plan(obs)  # training plans keep horizon and draw the same numbers
+    assert b.rollout.obs.shape[0] == tiny["horizon"] + 1 and th.equal(a.actions, b.actions)
+    assert th.equal(a.rollout.next_obs, b.rollout.next_obs)
+    # H = 0 scores Q(s_0, a_0) alone; the saved setting is kept by a later save.
+    assert VSMBRL.load(tmp_path / "m", eval_horizon=0).plan(obs, deterministic=True).rollout.obs.shape[0] == 1
+    far.save(tmp_path / "far")
+    assert VSMBRL.load(tmp_path / "far").eval_horizon == 5
+    with pytest.raises(ValueError, match="eval_horizon"):
+        VSMBRL.load(tmp_path / "m", eval_horizon=-1)
+
+
 @pytest.mark.parametrize("scoring", ["value_sum", "reward_sum"])
 def test_value_sum_steps_the_model_h_times_outside_training_rollouts(tiny, scoring):
     """A value_sum plan that feeds no D1 leaves out the model step at t = H; training rollouts and the reward

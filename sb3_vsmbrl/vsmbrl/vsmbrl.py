@@ -99,6 +99,7 @@ SETTINGS = (
     "consensus_draws",
     "critic_margin",
     "eval_n_trajectories",
+    "eval_horizon",
 )
 
 
@@ -124,7 +125,7 @@ def check_settings(**settings: Any) -> None:
     batch = settings["batch_size"] if settings["imagined_batch_size"] is None else settings["imagined_batch_size"]
     if not is_int(batch) or batch < 1:
         raise ValueError(f"imagined_batch_size must be an integer >= 1, got {batch!r}")
-    for name, low in (("imagined_updates_per_step", 0), ("eval_n_trajectories", 1)):  # None means a default
+    for name, low in (("imagined_updates_per_step", 0), ("eval_n_trajectories", 1), ("eval_horizon", 0)):  # None: a default
         value = settings[name]
         if value is not None and (not is_int(value) or value < low):
             raise ValueError(f"{name} must be None or an integer >= {low}, got {value!r}")
@@ -206,6 +207,10 @@ class VSMBRL(SAC):
         ``n_trajectories`` (the paper). Training plans and the imagined updates keep ``n_trajectories``, so
         ``VSMBRL.load(path, eval_n_trajectories=16)`` changes how a trained agent acts and nothing of how it learns.
         Opt-in; measured in docs/benchmarks.md
+    :param eval_horizon: model steps of a deterministic plan (evaluation, deployment); None uses ``horizon`` (the
+        paper). Training plans, D1 and the imagined updates keep ``horizon``, so ``VSMBRL.load(path, eval_horizon=8)``
+        lets a trained agent look further ahead (at about twice the plan's cost) and changes nothing of how it learns.
+        Opt-in; measured in docs/benchmarks.md
     :param termination_fn: ``(obs, actions, next_obs) -> bool tensor`` for learned-model rollouts; None looks the
         env id up in :mod:`sb3_vsmbrl.envs.termination`
     :param env_id: registered id of the env, used to pick the termination function and the simulator; inferred
@@ -257,6 +262,7 @@ class VSMBRL(SAC):
         consensus_draws: int = 0,
         critic_margin: float = 0.0,
         eval_n_trajectories: int | None = None,
+        eval_horizon: int | None = None,
         termination_fn: TerminationFn | None = None,
         env_id: str | None = None,
         dynamics_kwargs: dict[str, Any] | None = None,
@@ -324,6 +330,7 @@ class VSMBRL(SAC):
         self.consensus_draws = consensus_draws
         self.critic_margin = critic_margin
         self.eval_n_trajectories = eval_n_trajectories
+        self.eval_horizon = eval_horizon
         self.termination_fn = termination_fn
         self.env_id = env_id
         self.dynamics_kwargs = dynamics_kwargs or {}
@@ -460,9 +467,11 @@ class VSMBRL(SAC):
             generator = self._train_generator
         policy_fn, value_fn, spread_fn = self._planner_fns()
         self._sync_normalization()
-        n_candidates = self.n_trajectories
+        n_candidates, horizon = self.n_trajectories, self.horizon
         if deterministic and self.eval_n_trajectories is not None:
             n_candidates = int(self.eval_n_trajectories)
+        if deterministic and self.eval_horizon is not None:
+            horizon = int(self.eval_horizon)
         return shoot(
             obs,
             self.dynamics_model,
@@ -470,7 +479,7 @@ class VSMBRL(SAC):
             value_fn,
             self.scorer,
             n_candidates,
-            self.horizon,
+            horizon,
             self.gamma,
             generator=generator,
             include_mean=deterministic,
