@@ -209,7 +209,8 @@ class VSMBRL(SAC):
         Opt-in; measured in docs/benchmarks.md
     :param eval_horizon: model steps of a deterministic plan (evaluation, deployment); None uses ``horizon`` (the
         paper). Training plans, D1 and the imagined updates keep ``horizon``, so ``VSMBRL.load(path, eval_horizon=8)``
-        lets a trained agent look further ahead (at about twice the plan's cost) and changes nothing of how it learns.
+        lets a trained agent look further ahead (H = 8 takes 1.6x the latency of H = 4 at N = 4 in docs/benchmarks.md's
+        latency grid) and changes nothing of how it learns.
         Opt-in; measured in docs/benchmarks.md
     :param termination_fn: ``(obs, actions, next_obs) -> bool tensor`` for learned-model rollouts; None looks the
         env id up in :mod:`sb3_vsmbrl.envs.termination`
