@@ -5,7 +5,9 @@
 For every (env, method) and every variant of ``python -m sb3_vsmbrl.benchmark reevaluate`` ("planner" as saved,
 "actor" alone, and the others): the mean return over the last LAST (default 3) re-evaluated checkpoints per seed,
 mean ± sample std over seeds; in how many seeds that mean is at least the actor's; and the share of deterministic
-plans that overrode the policy's mean action. All variants of a checkpoint played the same episodes.
+plans that overrode the policy's mean action. All variants of a checkpoint played the same episodes. Where a run's
+checkpoints start at step 0, also the AUC over all of them, as ``summarise_learned.py`` computes it from a run's own
+evaluations (trapezoids over the steps, divided by the last step); "-" otherwise.
 """
 
 import csv
@@ -18,34 +20,40 @@ import numpy as np
 
 
 def main(folders: str, last: int = 3) -> None:
-    # (env, method) -> variant -> seed -> (last-mean return, mean override share or None)
+    # (env, method) -> variant -> seed -> (last-mean return, mean override share or None, AUC or None)
     cells: dict = defaultdict(lambda: defaultdict(dict))
     steps_seen: dict = defaultdict(set)
     for root in folders.split(","):
         for path in sorted(glob.glob(os.path.join(root, "runs", "*", "*", "seed*", "reevaluate.csv"))):
             env, method, seed = path.split(os.sep)[-4:-1]
             rows = list(csv.DictReader(open(path)))
-            steps = sorted({int(r["timesteps"]) for r in rows})[-last:]
+            every = sorted({int(r["timesteps"]) for r in rows})
+            steps = every[-last:]
             steps_seen[(env, method)].update(steps)
             for variant in dict.fromkeys(r["variant"] for r in rows):
                 mine = [r for r in rows if r["variant"] == variant and int(r["timesteps"]) in steps]
                 shares = [float(r["override_share"]) for r in mine if r["override_share"]]
+                curve = sorted((int(r["timesteps"]), float(r["return_mean"])) for r in rows if r["variant"] == variant)
+                t, y = np.array([c[0] for c in curve], dtype=float), np.array([c[1] for c in curve])
+                whole = len(curve) == len(every) > 1 and every[0] == 0
                 cells[(env, method)][variant][seed[4:]] = (
                     float(np.mean([float(r["return_mean"]) for r in mine])),
                     float(np.mean(shares)) if shares else None,
+                    float(np.sum((y[1:] + y[:-1]) / 2 * np.diff(t)) / t[-1]) if whole else None,
                 )
 
     def ms(values: list[float]) -> str:
         return f"{np.mean(values):.1f} ± {np.std(values, ddof=1):.1f}" if len(values) > 1 else f"{values[0]:.1f}"
 
-    print(f"| env | method | checkpoints | variant | seeds | last {last} | >= actor | overrides |")
-    print("|---|---|---|---|---|---|---|---|")
+    print(f"| env | method | checkpoints | variant | seeds | last {last} | >= actor | overrides | AUC |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for key, variants in sorted(cells.items()):
         actor = variants.get("actor", {})
         for variant, seeds in variants.items():
             names = sorted(seeds)
             returns = [seeds[s][0] for s in names]
             shares = [seeds[s][1] for s in names if seeds[s][1] is not None]
+            aucs = [seeds[s][2] for s in names]
             wins = (
                 "-"
                 if variant == "actor"
@@ -54,7 +62,7 @@ def main(folders: str, last: int = 3) -> None:
             steps = ",".join(str(s) for s in sorted(steps_seen[key]))
             print(
                 f"| {key[0]} | {key[1]} | {steps} | {variant} | {len(names)} ({','.join(names)}) | {ms(returns)} | {wins} | "
-                f"{f'{np.mean(shares):.2f}' if shares else '-'} |"
+                f"{f'{np.mean(shares):.2f}' if shares else '-'} | {ms(aucs) if None not in aucs else '-'} |"
             )
 
 
