@@ -209,8 +209,9 @@ class VSMBRL(SAC):
         Opt-in; measured in docs/benchmarks.md
     :param eval_horizon: model steps of a deterministic plan (evaluation, deployment); None uses ``horizon`` (the
         paper). Training plans, D1 and the imagined updates keep ``horizon``, so ``VSMBRL.load(path, eval_horizon=8)``
-        lets a trained agent look further ahead (H = 8 takes 1.6x the latency of H = 4 at N = 4 in docs/benchmarks.md's
-        latency grid) and changes nothing of how it learns.
+        sets how far a trained agent looks ahead when it acts (H = 8 takes 1.6x the latency of H = 4 at N = 4 in
+        docs/benchmarks.md's latency grid) and changes nothing of how it learns. Once set, it takes precedence over
+        ``horizon`` for deterministic plans (``load(path, horizon=8)`` then changes only the training plans).
         Opt-in; measured in docs/benchmarks.md
     :param termination_fn: ``(obs, actions, next_obs) -> bool tensor`` for learned-model rollouts; None looks the
         env id up in :mod:`sb3_vsmbrl.envs.termination`
@@ -330,8 +331,9 @@ class VSMBRL(SAC):
         self.common_noise = common_noise
         self.consensus_draws = consensus_draws
         self.critic_margin = critic_margin
-        self.eval_n_trajectories = eval_n_trajectories
-        self.eval_horizon = eval_horizon
+        # Checked above; stored as Python ints, so that the zip's JSON holds numbers (not pickled numpy scalars).
+        self.eval_n_trajectories = None if eval_n_trajectories is None else int(eval_n_trajectories)
+        self.eval_horizon = None if eval_horizon is None else int(eval_horizon)
         self.termination_fn = termination_fn
         self.env_id = env_id
         self.dynamics_kwargs = dynamics_kwargs or {}
@@ -515,7 +517,8 @@ class VSMBRL(SAC):
         self._announced_ready = ready
         if self.verbose >= 1:
             if ready:
-                print(f"VSMBRL: on-board model ready, planning with N={self.n_trajectories}, H={self.horizon}")
+                acting = "" if self.eval_horizon is None else f" (deterministic plans H={self.eval_horizon})"
+                print(f"VSMBRL: on-board model ready, planning with N={self.n_trajectories}, H={self.horizon}{acting}")
             else:
                 print(
                     f"VSMBRL: on-board model not ready (model_learning_starts={self.model_learning_starts}): "
