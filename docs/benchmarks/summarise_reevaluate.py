@@ -6,8 +6,8 @@ For every (env, method) and every variant of ``python -m sb3_vsmbrl.benchmark re
 "actor" alone, and the others): the mean return over the last LAST (default 3) re-evaluated checkpoints per seed,
 mean ± sample std over seeds; in how many seeds that mean is at least the actor's; and the share of deterministic
 plans that overrode the policy's mean action. All variants of a checkpoint played the same episodes. Where a run's
-checkpoints start at step 0, also the AUC over all of them, as ``summarise_learned.py`` computes it from a run's own
-evaluations (trapezoids over the steps, divided by the last step); "-" otherwise.
+checkpoints start at step 0, also the AUC over all of them, as the benchmark's report computes it from a run's own
+evaluations (``normalized_auc``: trapezoids over the steps, divided by the span); "-" otherwise.
 """
 
 import csv
@@ -17,6 +17,8 @@ import sys
 from collections import defaultdict
 
 import numpy as np
+
+from sb3_vsmbrl.benchmark.report import normalized_auc
 
 
 def main(folders: str, last: int = 3) -> None:
@@ -33,13 +35,14 @@ def main(folders: str, last: int = 3) -> None:
             for variant in dict.fromkeys(r["variant"] for r in rows):
                 mine = [r for r in rows if r["variant"] == variant and int(r["timesteps"]) in steps]
                 shares = [float(r["override_share"]) for r in mine if r["override_share"]]
-                curve = sorted((int(r["timesteps"]), float(r["return_mean"])) for r in rows if r["variant"] == variant)
-                t, y = np.array([c[0] for c in curve], dtype=float), np.array([c[1] for c in curve])
+                curve = np.array(
+                    sorted((float(r["timesteps"]), float(r["return_mean"])) for r in rows if r["variant"] == variant)
+                )
                 whole = len(curve) == len(every) > 1 and every[0] == 0
                 cells[(env, method)][variant][seed[4:]] = (
                     float(np.mean([float(r["return_mean"]) for r in mine])),
                     float(np.mean(shares)) if shares else None,
-                    float(np.sum((y[1:] + y[:-1]) / 2 * np.diff(t)) / t[-1]) if whole else None,
+                    normalized_auc(curve[:, 0], curve[:, 1]) if whole else None,
                 )
 
     def ms(values: list[float]) -> str:
