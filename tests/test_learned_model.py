@@ -236,8 +236,9 @@ def test_eval_horizon_lengthens_deterministic_plans_only(tiny, tmp_path):
     assert VSMBRL.load(tmp_path / "far").eval_horizon == 5
     with pytest.raises(ValueError, match="eval_horizon"):
         VSMBRL.load(tmp_path / "m", eval_horizon=-1)
-    # A numpy integer is kept as a Python int, so that the zip's JSON holds a number.
+    # A numpy integer is kept as a Python int, so that the zip's JSON holds a number (also from a load override).
     assert type(VSMBRL("MlpPolicy", "Pendulum-v1", eval_horizon=np.int64(3), **tiny).eval_horizon) is int
+    assert type(VSMBRL.load(tmp_path / "m", eval_horizon=np.int64(3)).eval_horizon) is int
 
 
 @pytest.mark.parametrize("scoring", ["value_sum", "reward_sum"])

@@ -331,9 +331,8 @@ class VSMBRL(SAC):
         self.common_noise = common_noise
         self.consensus_draws = consensus_draws
         self.critic_margin = critic_margin
-        # Checked above; stored as Python ints, so that the zip's JSON holds numbers (not pickled numpy scalars).
-        self.eval_n_trajectories = None if eval_n_trajectories is None else int(eval_n_trajectories)
-        self.eval_horizon = None if eval_horizon is None else int(eval_horizon)
+        self.eval_n_trajectories = eval_n_trajectories
+        self.eval_horizon = eval_horizon
         self.termination_fn = termination_fn
         self.env_id = env_id
         self.dynamics_kwargs = dynamics_kwargs or {}
@@ -344,6 +343,10 @@ class VSMBRL(SAC):
     def _setup_model(self) -> None:
         # Again here: ``load(path, **overrides)`` sets attributes without going through the constructor.
         check_settings(**{name: getattr(self, name) for name in SETTINGS})
+        # Python ints, also from a load override, so that the zip's JSON holds numbers (not pickled numpy scalars).
+        for name in ("eval_n_trajectories", "eval_horizon"):
+            if getattr(self, name) is not None:
+                setattr(self, name, int(getattr(self, name)))
         super()._setup_model()
         if self.planning:
             self._fuse_adam()
@@ -472,9 +475,9 @@ class VSMBRL(SAC):
         self._sync_normalization()
         n_candidates, horizon = self.n_trajectories, self.horizon
         if deterministic and self.eval_n_trajectories is not None:
-            n_candidates = int(self.eval_n_trajectories)
+            n_candidates = self.eval_n_trajectories
         if deterministic and self.eval_horizon is not None:
-            horizon = int(self.eval_horizon)
+            horizon = self.eval_horizon
         return shoot(
             obs,
             self.dynamics_model,
