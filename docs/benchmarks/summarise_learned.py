@@ -19,6 +19,8 @@ from collections import defaultdict
 
 import numpy as np
 
+from sb3_vsmbrl.benchmark.report import normalized_auc
+
 
 def main(folders: str, budget: float, label: str = "") -> None:
     rows = defaultdict(list)
@@ -39,7 +41,7 @@ def main(folders: str, budget: float, label: str = "") -> None:
                 stats = json.load(open(done)).get("plan_stats", {})
                 if stats.get("deterministic_plans"):
                     share = stats["mean_overridden"] / stats["deterministic_plans"]
-            auc = float(np.sum((y[1:] + y[:-1]) / 2 * np.diff(t)) / t[-1])
+            auc = normalized_auc(t, y)  # evaluations start at step 0: the mean return over [0, BUDGET]
             rows[(env, method)].append((seed[4:], auc, y[-1], y[-3:].mean(), actor[-3:].mean(), share))
 
     def ms(values: list[float]) -> str:
