@@ -840,6 +840,27 @@ def test_checkpoints_then_reevaluate_on_the_same_episodes(tmp_path, capsys):
         k: next(r for r in again if r["variant"] == "planner" and int(r["timesteps"]) == steps[-1])[k]
         for k in ("return_mean", "episodes")
     }
+    # The saved planner's and the actor's rows are taken as they are when their episodes are the same and the
+    # checkpoint is not newer than the file; otherwise (more episodes, a rewritten checkpoint) they are played again.
+    marked = [{**r, "return_mean": "12345.0"} if r["variant"] in ("planner", "actor") else r for r in again]
+    with open(run / "reevaluate.csv", "w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=reevaluate.FIELDS)
+        writer.writeheader()
+        writer.writerows(marked)
+    episodes = int(again[0]["episodes"])
+    reused = reevaluate.reevaluate_run(run, {"n2": {"n_trajectories": 2}}, last=1)
+    assert [r["return_mean"] for r in reused if r["variant"] in ("planner", "actor")] == [12345.0, 12345.0]
+    assert reused[-1]["variant"] == "n2" and reused[-1]["return_mean"] != 12345.0
+    assert all(isinstance(r["timesteps"], int) and isinstance(r["episodes"], int) for r in reused)
+    latest = run / storage.CHECKPOINTS / f"{steps[-1]}.zip"
+    os.utime(latest, (latest.stat().st_mtime + 10, latest.stat().st_mtime + 10))
+    replayed = reevaluate.reevaluate_run(run, {}, last=1)
+    assert [r["return_mean"] for r in replayed] == [
+        float(by[steps[-1], "planner"]["return_mean"]),
+        float(by[steps[-1], "actor"]["return_mean"]),
+    ]
+    more = reevaluate.reevaluate_run(run, {}, last=2, n_episodes=episodes + 1)
+    assert 12345.0 not in [r["return_mean"] for r in more] and {r["episodes"] for r in more} == {episodes + 1}
     # Bad input is named before anything is evaluated.
     for variants, kwargs, match in [
         ({"typo": {"consensus_draw": 4}}, {}, "typo.*consensus_draw"),

@@ -7,6 +7,9 @@ A setting that only changes how a trained VSMBRL acts (:data:`ACTING_SETTINGS`: 
 (``VSMBRL.load(zip, **overrides)``), and every variant, the saved settings ("planner") and the actor alone ("actor")
 play the same episodes (the same evaluation env seed for all of them at a checkpoint). One ``reevaluate.csv`` per
 run folder: a row per (checkpoint, variant); a later call replaces the rows it evaluates again and keeps the others.
+The "planner" and "actor" rows of a checkpoint are not played again when the file already holds them for the same
+number of episodes and the checkpoint is not newer than the file (a variant's name may be given new overrides, so
+variants are always played).
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -99,11 +103,27 @@ def reevaluate_run(
             VSMBRL.load(saved[0][1], device="cpu", **overrides)
         except ValueError as error:
             raise ValueError(f"variant {name!r}: {error}") from error
+    path = run_dir / "reevaluate.csv"
+    previous: list[dict[str, str]] = []
+    if path.exists():
+        with open(path, newline="") as file:
+            previous = list(csv.DictReader(file))
+    written = path.stat().st_mtime if previous else -math.inf
+    # The saved settings and the actor play the same episodes as before: their rows can be taken as they are.
+    reusable = {
+        (int(r["timesteps"]), r["variant"]): r
+        for r in previous
+        if r["variant"] in ("planner", "actor") and int(r["episodes"]) == episodes
+    }
     rows: list[dict[str, Any]] = []
-    for steps, path in saved:
+    for steps, checkpoint in saved:
         for name, overrides in {"planner": {}, "actor": {}, **variants}.items():
+            old = reusable.get((steps, name))
+            if old is not None and checkpoint.stat().st_mtime <= written:
+                rows.append(_typed(old))
+                continue
             env = make_eval_env(env_id, seed + SEED_OFFSET + steps)
-            model = VSMBRL.load(path, device="cpu", **overrides)
+            model = VSMBRL.load(checkpoint, device="cpu", **overrides)
             before = dict(model.plan_stats)  # the training run's counters: only this evaluation's plans count
             agent: Any = model.policy if name == "actor" else model
             returns, lengths = play(agent, env, episodes)
@@ -121,12 +141,8 @@ def reevaluate_run(
                     "override_share": overridden / made if name != "actor" and made > 0 else None,
                 }
             )
-    path = run_dir / "reevaluate.csv"
     done = {(row["timesteps"], row["variant"]) for row in rows}
-    kept: list[dict[str, Any]] = []
-    if path.exists():
-        with open(path, newline="") as file:
-            kept = [r for r in csv.DictReader(file) if (int(r["timesteps"]), r["variant"]) not in done]
+    kept = [r for r in previous if (int(r["timesteps"]), r["variant"]) not in done]
     # Per checkpoint: the saved planner, the actor, then the variants in the order they were first evaluated.
     first = {"planner": 0, "actor": 1}
     merged = sorted([*kept, *rows], key=lambda r: (int(r["timesteps"]), first.get(r["variant"], 2)))
@@ -135,6 +151,20 @@ def reevaluate_run(
         writer.writeheader()
         writer.writerows(merged)
     return rows
+
+
+def _typed(row: Mapping[str, str]) -> dict[str, Any]:
+    """A ``reevaluate.csv`` row as :func:`reevaluate_run` makes it (numbers, None for an empty share)."""
+    share = row["override_share"]
+    return {
+        "timesteps": int(row["timesteps"]),
+        "variant": row["variant"],
+        "return_mean": float(row["return_mean"]),
+        "return_std": float(row["return_std"]),
+        "length_mean": float(row["length_mean"]),
+        "episodes": int(row["episodes"]),
+        "override_share": float(share) if share else None,
+    }
 
 
 def build_parser() -> argparse.ArgumentParser:
