@@ -87,6 +87,47 @@ def test_deterministic_actions_do_not_depend_on_batch_mates(tiny):
         np.testing.assert_allclose(model.predict(obs[i], deterministic=True)[0], batch[i], atol=1e-6)
 
 
+def test_loss_window_is_the_mean_over_the_last_updates():
+    from sb3_vsmbrl.vsmbrl.diagnostics import LossWindow
+
+    window = LossWindow(4)
+    assert window.mean() is None
+    window.add(10.0, 0)  # a call without updates adds nothing
+    assert window.mean() is None
+    window.add(1.0, 1)
+    window.add(3.0, 2)  # calls weigh by their updates: (1 + 3 + 3) / 3
+    assert window.mean() == 7.0 / 3.0
+    window.add(5.0, 1)
+    window.add(7.0, 1)  # 5 updates: the oldest call (1 update) leaves, the last 4 stay
+    assert window.mean() == (3.0 * 2 + 5.0 + 7.0) / 4
+    window.add(9.0, 3)  # whole calls leave while at least 4 updates stay: 3.0's two and 5.0's one
+    assert window.mean() == (7.0 + 9.0 * 3) / 4
+    window.add(2.0, 8)  # a call larger than the window is the window
+    assert window.mean() == 2.0
+
+
+def test_training_diagnostics_losses_are_means_over_the_last_updates(tiny):
+    model = VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, **tiny)
+    seen: list[tuple[float, float]] = []
+    train = model.train
+
+    def recording_train(gradient_steps: int, batch_size: int = 64) -> None:
+        train(gradient_steps, batch_size)
+        values = model.logger.name_to_value
+        seen.append((values["train/critic_loss"], values.get("train/imagined_critic_loss", float("nan"))))
+        values.pop("train/imagined_critic_loss", None)  # absent from the next call unless it runs imagined updates
+
+    model.train = recording_train  # type: ignore[method-assign]
+    model.learn(200)
+    d = model.training_diagnostics()
+    real = [r for r, _ in seen]
+    imagined = [i for _, i in seen if np.isfinite(i)]
+    assert len(real) == 200 - tiny["learning_starts"] and imagined  # one gradient step per env step, all in the window
+    np.testing.assert_allclose(d["critic_loss"], np.mean(real), rtol=1e-9)
+    # no warm-up: every call makes N imagined updates, so the window's mean is the calls' mean
+    np.testing.assert_allclose(d["imagined_critic_loss"], np.mean(imagined), rtol=1e-9)
+
+
 def test_training_diagnostics_report_what_explains_a_run(tiny):
     model = VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, **{**tiny, "imagined_warmup": 200}).learn(200)
     d = model.training_diagnostics()

@@ -4,6 +4,7 @@ entries of SB3's logger, recorded for training rollouts.
 
 from __future__ import annotations
 
+from collections import deque
 from typing import Any
 
 import torch as th
@@ -68,6 +69,31 @@ class PlanCounts:
         self.counts["fallbacks"] += fallbacks
         self.counts["mean_overridden"] += overridden
         return fallbacks
+
+
+class LossWindow:
+    """The mean of a training loss over its last ``window`` updates, fed one train call at a time (the call's mean
+    loss and its number of updates): a figure for an evaluation row that one minibatch's loss, noisy by a factor of
+    ten from one update to the next, is not. A call is kept whole, so the mean may reach a little further back."""
+
+    def __init__(self, window: int = 1000) -> None:
+        self.window = window
+        self._calls: deque[tuple[float, int]] = deque()  # (mean loss, updates) per train call, oldest first
+        self._updates = 0
+
+    def add(self, mean: float, updates: int) -> None:
+        if updates <= 0:
+            return
+        self._calls.append((mean, updates))
+        self._updates += updates
+        while self._updates - self._calls[0][1] >= self.window:
+            self._updates -= self._calls.popleft()[1]
+
+    def mean(self) -> float | None:
+        """None before the first update."""
+        if not self._calls:
+            return None
+        return sum(mean * n for mean, n in self._calls) / self._updates
 
 
 def log_plan(logger: Any, plan: Plan, elapsed: float, gamma: float, model_diagnostics: dict[str, float]) -> None:

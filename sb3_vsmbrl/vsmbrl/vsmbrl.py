@@ -26,7 +26,7 @@ from sb3_vsmbrl.envs.termination import TerminationFn, get_termination_fn, nonde
 from sb3_vsmbrl.optim import fused_adam_supported
 from sb3_vsmbrl.planning import Plan, PolicyFn, ValueFn, shoot
 from sb3_vsmbrl.scoring import Scorer, get_scorer, reads_rewards
-from sb3_vsmbrl.vsmbrl.diagnostics import PlanCounts, log_counts, log_plan
+from sb3_vsmbrl.vsmbrl.diagnostics import LossWindow, PlanCounts, log_counts, log_plan
 from sb3_vsmbrl.vsmbrl.nets import CriticRegression, PlannerNets
 from sb3_vsmbrl.vsmbrl.policies import MlpPolicy, PlannerPolicy
 
@@ -373,7 +373,8 @@ class VSMBRL(SAC):
         self._plan_counts = PlanCounts(self.__dict__.pop("plan_stats", {}), lazy=not host_reads_free(self.device))
         self._fast_nets = PlannerNets()
         self._planner_policy = PlannerPolicy(self.policy, self._planned_actions)
-        self._latest: dict[str, float] = {}
+        # The critic losses over the last 1000 SAC updates, on real (D2) and imagined (D1) minibatches
+        self._losses = {"critic_loss": LossWindow(1000), "imagined_critic_loss": LossWindow(1000 * self.n_trajectories)}
 
     def _fuse_adam(self) -> None:
         """Rebuild the actor's and critic's Adam with its fused kernel, when the user chose no optimizer settings.
@@ -662,11 +663,13 @@ class VSMBRL(SAC):
                 self._first_model_fit = self.num_timesteps
 
     def training_diagnostics(self) -> dict[str, float]:
-        """What explains a run, for benchmarks and callbacks: the latest critic loss on real (D2) and imagined (D1)
-        minibatches, the on-board model's latest fit figures (``val_mse``: held-out error of the elites, in
-        normalised units), the imagined updates per SAC update now, and the planner's counters (``mean_overridden``
-        of ``deterministic_plans``: how often a deterministic plan did not take the policy's mean action)."""
-        out = dict(self._latest)
+        """What explains a run, for benchmarks and callbacks: the critic loss on real (D2) minibatches, its mean over
+        the last 1000 SAC updates, and on imagined (D1) ones, over the last 1000 N imagined updates (about the same
+        stretch of training), absent before the first update of each kind; the on-board model's latest fit figures
+        (``val_mse``: held-out error of the elites, in normalised units), the imagined updates per SAC update now,
+        and the planner's counters (``mean_overridden`` of ``deterministic_plans``: how often a deterministic plan
+        did not take the policy's mean action)."""
+        out = {key: mean for key, window in self._losses.items() if (mean := window.mean()) is not None}
         if self.dynamics_model is not None:
             out.update({f"model_{k}": float(v) for k, v in self.dynamics_model.diagnostics().items()})
             out["imagined_updates_per_step"] = float(self.n_imagined_updates(1))
@@ -695,8 +698,8 @@ class VSMBRL(SAC):
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         super().train(gradient_steps, batch_size)
-        if "train/critic_loss" in self.logger.name_to_value:
-            self._latest["critic_loss"] = float(self.logger.name_to_value["train/critic_loss"])
+        if "train/critic_loss" in self.logger.name_to_value:  # SB3's mean over this call's gradient steps
+            self._losses["critic_loss"].add(float(self.logger.name_to_value["train/critic_loss"]), gradient_steps)
         if self.dynamics_model is None:
             return
         self._train_critic_imagined(self.n_imagined_updates(gradient_steps), self.imagined_batch_size or batch_size)
@@ -752,8 +755,9 @@ class VSMBRL(SAC):
                 loss.backward()
             self.critic.optimizer.step()
             losses[i] = loss.detach()
-        self._latest["imagined_critic_loss"] = float(losses.mean())
-        self.logger.record("train/imagined_critic_loss", self._latest["imagined_critic_loss"])
+        mean_loss = float(losses.mean())
+        self._losses["imagined_critic_loss"].add(mean_loss, n_updates)
+        self.logger.record("train/imagined_critic_loss", mean_loss)
         self.logger.record("train/n_imagined_updates", n_updates, exclude="tensorboard")
 
     def learn(
@@ -790,7 +794,7 @@ class VSMBRL(SAC):
             "_warned_fallback",
             "_planned_since_dump",
             "_plan_counts",
-            "_latest",
+            "_losses",
         ]
 
     def save(self, path: Any, exclude: Any = None, include: Any = None) -> None:
