@@ -467,7 +467,7 @@ def diagnostics_lines(curves: Sequence[Curve]) -> list[str]:
         "*Model held-out MSE*: the ensemble's latest fit, elites, normalised units (none for the simulator). "
         "*Plans off the mean action*: the share of that evaluation's deterministic plans whose chosen candidate was "
         "not the policy's mean action. *Critic loss*: on real (D2) and imagined (D1) minibatches, the mean over the "
-        "last 1000 SAC updates (runs recorded before 2026-12-17: the latest update's, one minibatch). "
+        "last 1000 SAC updates (runs of code before `45313b4`: the latest update's, one minibatch). "
         "*Planner - actor return*: the evaluation return with the planner less that of the SAC actor alone "
         "(the two evaluations draw start states of their own, so it is not 0 even where the planner does not act).",
         "",
