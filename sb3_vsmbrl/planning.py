@@ -57,6 +57,8 @@ class Plan(NamedTuple):
     fallback: th.Tensor  # (B,) bool: no valid candidate, the policy's own action was used
     policy_mean: th.Tensor  # (B, A) the policy's mean action at s_0, for diagnostics
     rollout: Rollout  # with R > 1 draws, (H+1, B, R * N, ...): draw r of candidate n at column r * N + n
+    #: K: the scores read the rollout's first K + 1 steps (H, unless ``shoot`` ran with ``score_steps``)
+    score_steps: int
 
 
 def _draw(generator: th.Generator | None, like: th.Tensor, *shape: int) -> th.Tensor:
@@ -95,6 +97,7 @@ def shoot(
     margin: float = 0.0,
     spread_fn: ValueFn | None = None,
     last_step: bool = True,
+    score_steps: int | None = None,
 ) -> Plan:
     """Shoot ``n_candidates`` trajectories of ``horizon`` steps from each row of ``obs`` and pick the best.
 
@@ -138,8 +141,14 @@ def shoot(
         reward scorers and the imagined buffer read. False saves that step for a scorer of Q-values alone
         (value_sum: eq. 6 needs s_0..s_H): the rollout's last transition then holds s_H as its next state, reward 0
         and no termination
+    :param score_steps: K <= H: candidates are scored, checked for validity and compared on their first K + 1 pairs
+        s_0..s_K alone, as if the plan had horizon K, and the steps after them only extend the rollout (longer
+        imagined trajectories for the imagined buffer); None scores all H + 1
     """
     B, N, H, A = obs.shape[0], n_candidates, horizon, action_dim
+    if score_steps is not None and (not is_int(score_steps) or not 0 <= score_steps <= horizon):
+        raise ValueError(f"score_steps must be None or an integer in [0, horizon={horizon}], got {score_steps!r}")
+    K = H if score_steps is None else int(score_steps)
     Bn, Nc, R = 1 if batch_invariant else B, 1 if common_noise else N, draws
     if not is_int(R) or R < 1:
         raise ValueError(f"draws must be an integer >= 1, got {draws!r}")
@@ -207,12 +216,13 @@ def shoot(
     numbers = th.cat([next_t, act_t, rew_t.unsqueeze(-1), q_t.unsqueeze(-1)], dim=-1)  # (H+1, B, R*N, S + A + 2)
     finite = th.isfinite(numbers).all(-1)  # (H+1, B, R*N)
     ok_t = (alive_t > 0) & finite  # (H+1, B, R*N)
-    # A candidate is invalid if any step of its live part is non-finite; dead steps do not matter.
-    valid_draws = (ok_t | (alive_t == 0)).all(dim=0).reshape(B, R, N)  # (B, R, N)
+    # A candidate is invalid if any step of its (scored) live part is non-finite; dead steps do not matter.
+    valid_draws = (ok_t | (alive_t == 0))[: K + 1].all(dim=0).reshape(B, R, N)  # (B, R, N)
     rewards = th.where(ok_t, rew_t, 0.0)  # (H+1, B, R*N)
     q_values = th.where(ok_t, q_t, 0.0)  # (H+1, B, R*N)
-    # Scorers take (..., H+1): move time last.
-    draw_scores = scorer(rewards.permute(1, 2, 0), q_values.permute(1, 2, 0), alive_t.permute(1, 2, 0), gamma)
+    # Scorers take (..., K+1): the scored steps, time last.
+    scored = [x[: K + 1].permute(1, 2, 0) for x in (rewards, q_values, alive_t)]  # 3 x (B, R*N, K+1)
+    draw_scores = scorer(scored[0], scored[1], scored[2], gamma)
     draw_scores = draw_scores.reshape(B, R, N)  # (B, R, N)
     valid_draws = valid_draws & th.isfinite(draw_scores)
     valid = valid_draws.all(dim=1)  # (B, N)
@@ -224,9 +234,9 @@ def shoot(
         if margin > 0:
             assert spread_fn is not None
             spread_t = spread_fn(obs_t.reshape(-1, obs_t.shape[-1]), act_t.reshape(-1, A)).reshape(rew_t.shape)
-            spread_t = th.where(ok_t, spread_t, 0.0)  # (H+1, B, R*N)
+            spread_t = th.where(ok_t, spread_t, 0.0)[: K + 1].permute(1, 2, 0)  # (B, R*N, K+1)
             # U (B, N): the uncertainty of each candidate's score, weighted as value_sum weighs its Q-values
-            spread = value_sum(rewards.permute(1, 2, 0), spread_t.permute(1, 2, 0), alive_t.permute(1, 2, 0), gamma)
+            spread = value_sum(scored[0], spread_t, scored[2], gamma)
             spread = spread.reshape(B, R, N).mean(dim=1)
             wins &= scores - scores[:, :1] > margin * 0.5 * (spread + spread[:, :1])
         wins[:, 0] = True
@@ -240,4 +250,4 @@ def shoot(
     assert policy_first is not None and policy_mean is not None
     actions = th.where(fallback.unsqueeze(1), policy_first, chosen)
     rollout = Rollout(obs_t, act_t, next_t, rewards, q_values, term_t, alive_t, ok_t, last_step)
-    return Plan(actions, best, scores, valid, fallback, policy_mean, rollout)
+    return Plan(actions, best, scores, valid, fallback, policy_mean, rollout, K)

@@ -100,6 +100,8 @@ def test_dynamics_kwargs_of_the_wrong_model_are_named():
         (dict(eval_n_trajectories=1.5), "eval_n_trajectories"),
         (dict(eval_horizon=-1), "eval_horizon"),
         (dict(eval_horizon="8"), "eval_horizon"),
+        (dict(horizon=4, imagined_horizon=3), "imagined_horizon"),
+        (dict(imagined_horizon=6.0), "imagined_horizon"),
         (dict(dynamics_kwargs=dict(hidden_size=0)), "hidden_size"),
         (dict(dynamics_kwargs=dict(learning_rate=-1e-3)), "learning_rate"),
         (dict(dynamics_kwargs=dict(max_train_samples=0)), "max_train_samples"),

@@ -282,6 +282,28 @@ def test_eval_horizon_lengthens_deterministic_plans_only(tiny, tmp_path):
     assert type(VSMBRL.load(tmp_path / "m", eval_horizon=np.int64(3)).eval_horizon) is int
 
 
+def test_imagined_horizon_lengthens_the_training_rollouts_for_d1_only(tiny, tmp_path):
+    H = tiny["horizon"]
+    base = VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, **tiny).learn(200)
+    long = VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, imagined_horizon=H + 2, **tiny).learn(200)
+    assert long.rollout_horizon == H + 2 and base.rollout_horizon == H
+    # the same number of planned steps (the model is ready at the same step), each giving N (H + 3) transitions
+    assert long.imagined_buffer.size() * (H + 1) == base.imagined_buffer.size() * (H + 3) > 0
+    obs = th.tensor([[0.1, 0.9, -0.4], [1.0, 0.0, 2.0]])
+    long._collecting = True  # as in a training rollout
+    plan = long.plan(obs)
+    assert plan.rollout.obs.shape[0] == H + 3 and plan.score_steps == H  # scored and chosen as an H-step plan
+    assert long.plan(obs, deterministic=True).rollout.obs.shape[0] == H + 1  # evaluation plans keep horizon
+    long._collecting = False
+    assert long.plan(obs).rollout.obs.shape[0] == H + 1  # so does a stochastic predict outside training
+    long.save(tmp_path / "m")
+    assert VSMBRL.load(tmp_path / "m").imagined_horizon == H + 2
+    assert VSMBRL.load(tmp_path / "m", imagined_horizon=None).rollout_horizon == H
+    with pytest.raises(ValueError, match=r"imagined_horizon must be None or an integer >= 2 \(horizon\)"):
+        VSMBRL.load(tmp_path / "m", imagined_horizon=H - 1)
+    assert type(VSMBRL("MlpPolicy", "Pendulum-v1", imagined_horizon=np.int64(3), **tiny).imagined_horizon) is int
+
+
 @pytest.mark.parametrize("scoring", ["value_sum", "reward_sum"])
 def test_value_sum_steps_the_model_h_times_outside_training_rollouts(tiny, scoring):
     """A value_sum plan that feeds no D1 leaves out the model step at t = H; training rollouts and the reward

@@ -138,6 +138,53 @@ def test_without_the_last_step_value_sum_scores_the_same_on_h_model_steps(H):
     assert full.rollout.last_step and not short.rollout.last_step  # the flag that keeps the placeholder out of D1
 
 
+@pytest.mark.parametrize("scorer", [value_sum, reward_sum, reward_value])
+@pytest.mark.parametrize("K", [0, 1, 3])
+def test_score_steps_scores_a_longer_rollout_on_its_first_steps(scorer, K):
+    """shoot(H=5, score_steps=K) scores and picks as shoot(H=K) does, and its rollout holds all 6 steps (for D1)."""
+    s0, H, gamma = th.tensor([[0.0], [0.6]]), 5, 0.9
+    args = (fixed_policy, critic, scorer, len(CANDIDATES))
+    short = shoot(s0, LinearModel(), *args, K, gamma, action_dim=1)
+    long = shoot(s0, LinearModel(), *args, H, gamma, action_dim=1, score_steps=K)
+    for b in range(2):
+        ref = expected_scores(s0[b, 0].item(), K, gamma)[scorer.__name__]
+        np.testing.assert_allclose(long.scores[b].numpy(), ref, rtol=1e-5)
+    assert th.equal(long.scores, short.scores) and th.equal(long.best, short.best) and th.equal(long.actions, short.actions)
+    assert long.rollout.obs.shape == (H + 1, 2, len(CANDIDATES), 1) and long.rollout.last_step
+    assert th.equal(long.rollout.next_obs[: K + 1], short.rollout.next_obs)
+    assert (long.score_steps, short.score_steps) == (K, K)
+    assert shoot(s0, LinearModel(), *args, H, gamma, action_dim=1).score_steps == H  # None: every step
+
+
+def test_score_steps_validity_reads_the_scored_steps_and_is_checked():
+    class LateNaN(LinearModel):
+        """NaN next states for candidate 1 from the third step on (t = 2)."""
+
+        def __init__(self):
+            super().__init__()
+            self.t = 0
+
+        def step(self, state, actions, noise=None):
+            out = super().step(state, actions, noise)
+            self.t += 1
+            if self.t >= 3:
+                bad = th.zeros(state.shape[0], dtype=th.bool)
+                bad[1::5] = True
+                nan = th.where(bad[:, None], th.nan, out.obs)
+                out = ModelStep(nan, nan, out.reward, out.terminated)
+            return out
+
+    args = (fixed_policy, critic, value_sum, len(CANDIDATES), 4, 0.9)
+    scored_past_it = shoot(th.zeros(1, 1), LateNaN(), *args, action_dim=1)
+    scored_before_it = shoot(th.zeros(1, 1), LateNaN(), *args, action_dim=1, score_steps=1)
+    assert not scored_past_it.valid[0, 1] and scored_before_it.valid[0, 1]
+    # D1 still takes only the finite steps of it
+    assert not scored_before_it.rollout.ok[2:, 0, 1].any() and scored_before_it.rollout.ok[:2, 0, 1].all()
+    for bad in (-1, 5, 1.5, True):
+        with pytest.raises(ValueError, match="score_steps"):
+            shoot(th.zeros(1, 1), LinearModel(), *args, action_dim=1, score_steps=bad)
+
+
 @pytest.mark.parametrize("common", [True, False])
 def test_include_mean_makes_candidate_zero_the_mean_policy(common):
     args = (th.zeros(3, 1), LinearModel(), fixed_policy, critic, value_sum, 5, 2, 0.9)

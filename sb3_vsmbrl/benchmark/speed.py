@@ -401,7 +401,7 @@ def part_gemms(model: SAC) -> dict[str, list[Gemm]]:
             model, model.n_imagined_updates(1), model.imagined_batch_size or model.batch_size
         )
         rows = model.n_envs * model.n_trajectories
-        out["predict"] = predict_gemms(model, rows, model.horizon, with_ensemble=ensemble_layers(model) is not None)
+        out["predict"] = predict_gemms(model, rows, model.rollout_horizon, with_ensemble=ensemble_layers(model) is not None)
         out["model_fit"] = fit_gemms(model, getattr(model.dynamics_model, "last_losses", {}))
     else:
         out["predict"] = mlp_gemms(model.n_envs, actor_layers(model))
@@ -426,7 +426,7 @@ def floors(models: dict[str, SAC], env_id: str, dtypes: Sequence[th.dtype] = (th
             if th.bfloat16 in times:
                 floor_bf16[label] = sum(times[th.bfloat16][g] for g in part_list) * per_step
         if isinstance(model, VSMBRL) and ensemble_layers(model) is None:
-            simulated = model.n_envs * model.n_trajectories * (model.horizon + 1) * physics
+            simulated = model.n_envs * model.n_trajectories * (model.rollout_horizon + 1) * physics
             floor["predict"] += simulated
             if floor_bf16:
                 floor_bf16["predict"] += simulated

@@ -128,13 +128,15 @@ def log_counts(logger: Any, counts: dict[str, int]) -> None:
 def scorer_disagreement(plan: Plan, gamma: float) -> dict[str, th.Tensor]:
     """Share of envs where two of the built-in scorers would pick different candidates on the same rollouts (0-d
     tensors, read by the caller). With R > 1 draws per candidate, each scorer scores a candidate by the mean over its
-    draws, as the plan did."""
-    r = plan.rollout
+    draws, as the plan did, on the steps the plan scored."""
+    r, K = plan.rollout, plan.score_steps
     B, N = plan.scores.shape
-    args = (r.rewards.permute(1, 2, 0), r.q_values.permute(1, 2, 0), r.alive.permute(1, 2, 0), gamma)  # (B, R*N, H+1)
+    rewards, q_values, alive = (x[: K + 1].permute(1, 2, 0) for x in (r.rewards, r.q_values, r.alive))  # (B, R*N, K+1)
     neg_inf = th.full_like(plan.scores, -th.inf)
     picks = {
-        name: th.where(plan.valid, fn(*args).reshape(B, -1, N).mean(dim=1), neg_inf).argmax(dim=1)  # (B,)
+        name: th.where(plan.valid, fn(rewards, q_values, alive, gamma).reshape(B, -1, N).mean(dim=1), neg_inf).argmax(
+            dim=1
+        )  # (B,)
         for name, fn in SCORERS.items()
     }
     names = list(SCORERS)

@@ -100,6 +100,7 @@ SETTINGS = (
     "critic_margin",
     "eval_n_trajectories",
     "eval_horizon",
+    "imagined_horizon",
 )
 
 
@@ -125,10 +126,16 @@ def check_settings(**settings: Any) -> None:
     batch = settings["batch_size"] if settings["imagined_batch_size"] is None else settings["imagined_batch_size"]
     if not is_int(batch) or batch < 1:
         raise ValueError(f"imagined_batch_size must be an integer >= 1, got {batch!r}")
-    for name, low in (("imagined_updates_per_step", 0), ("eval_n_trajectories", 1), ("eval_horizon", 0)):  # None: a default
+    for name, low in (
+        ("imagined_updates_per_step", 0),
+        ("eval_n_trajectories", 1),
+        ("eval_horizon", 0),
+        ("imagined_horizon", settings["horizon"]),
+    ):  # None: a default
         value = settings[name]
         if value is not None and (not is_int(value) or value < low):
-            raise ValueError(f"{name} must be None or an integer >= {low}, got {value!r}")
+            bound = f"{low} (horizon)" if name == "imagined_horizon" else f"{low}"
+            raise ValueError(f"{name} must be None or an integer >= {bound}, got {value!r}")
     if batch > settings["imagined_buffer_size"]:
         raise ValueError(
             f"imagined_batch_size={batch} is larger than imagined_buffer_size="
@@ -207,6 +214,12 @@ class VSMBRL(SAC):
         ``n_trajectories`` (the paper). Training plans and the imagined updates keep ``n_trajectories``, so
         ``VSMBRL.load(path, eval_n_trajectories=16)`` changes how a trained agent acts and nothing of how it learns.
         Opt-in; measured in docs/benchmarks.md
+    :param imagined_horizon: model steps of a training rollout, whose transitions fill D1; None uses ``horizon``
+        (the paper). Larger, each training plan rolls its candidates out this far but scores and chooses them on
+        their first ``horizon`` + 1 pairs as before, so the action taken is still an H-step plan's while D1 gets
+        N (``imagined_horizon`` + 1) transitions per env step, reaching further from the real states, for the
+        model steps and critic pass of the longer rollout. Deterministic plans (evaluation, deployment) are
+        unchanged. Opt-in; it separates longer imagined data from longer plans (``horizon=8`` changes both)
     :param eval_horizon: model steps of a deterministic plan (evaluation, deployment); None uses ``horizon`` (the
         paper). Training plans, D1 and the imagined updates keep ``horizon``, so ``VSMBRL.load(path, eval_horizon=8)``
         sets how far a trained agent looks ahead when it acts (H = 8 takes 1.6x the latency of H = 4 at N = 4 in
@@ -265,6 +278,7 @@ class VSMBRL(SAC):
         critic_margin: float = 0.0,
         eval_n_trajectories: int | None = None,
         eval_horizon: int | None = None,
+        imagined_horizon: int | None = None,
         termination_fn: TerminationFn | None = None,
         env_id: str | None = None,
         dynamics_kwargs: dict[str, Any] | None = None,
@@ -333,6 +347,7 @@ class VSMBRL(SAC):
         self.critic_margin = critic_margin
         self.eval_n_trajectories = eval_n_trajectories
         self.eval_horizon = eval_horizon
+        self.imagined_horizon = imagined_horizon
         self.termination_fn = termination_fn
         self.env_id = env_id
         self.dynamics_kwargs = dynamics_kwargs or {}
@@ -344,7 +359,7 @@ class VSMBRL(SAC):
         # Again here: ``load(path, **overrides)`` sets attributes without going through the constructor.
         check_settings(**{name: getattr(self, name) for name in SETTINGS})
         # Python ints, also from a load override, so that the zip's JSON holds numbers (not pickled numpy scalars).
-        for name in ("eval_n_trajectories", "eval_horizon"):
+        for name in ("eval_n_trajectories", "eval_horizon", "imagined_horizon"):
             if getattr(self, name) is not None:
                 setattr(self, name, int(getattr(self, name)))
         super()._setup_model()
@@ -474,11 +489,13 @@ class VSMBRL(SAC):
             generator = self._train_generator
         policy_fn, value_fn, spread_fn = self._planner_fns()
         self._sync_normalization()
-        n_candidates, horizon = self.n_trajectories, self.horizon
+        n_candidates, horizon, score_steps = self.n_trajectories, self.horizon, None
         if deterministic and self.eval_n_trajectories is not None:
             n_candidates = self.eval_n_trajectories
         if deterministic and self.eval_horizon is not None:
             horizon = self.eval_horizon
+        if self._collecting and not deterministic and self.rollout_horizon > self.horizon:
+            horizon, score_steps = self.rollout_horizon, self.horizon  # D1 gets the longer rollout
         return shoot(
             obs,
             self.dynamics_model,
@@ -499,7 +516,13 @@ class VSMBRL(SAC):
             margin=float(self.critic_margin) if deterministic else 0.0,
             spread_fn=spread_fn,
             last_step=self._collecting or reads_rewards(self.scorer),
+            score_steps=score_steps,
         )
+
+    @property
+    def rollout_horizon(self) -> int:
+        """Model steps of a training rollout's plan: ``imagined_horizon``, or ``horizon`` when that is None."""
+        return self.horizon if self.imagined_horizon is None else self.imagined_horizon
 
     def _sync_normalization(self) -> None:
         """Hand the on-board model the VecNormalize statistics, so a learned model's termination functions read raw
@@ -522,6 +545,8 @@ class VSMBRL(SAC):
         if self.verbose >= 1:
             if ready:
                 acting = "" if self.eval_horizon is None else f" (deterministic plans H={self.eval_horizon})"
+                if self.rollout_horizon > self.horizon:
+                    acting += f" (training rollouts of {self.rollout_horizon} steps for D1)"
                 print(f"VSMBRL: on-board model ready, planning with N={self.n_trajectories}, H={self.horizon}{acting}")
             else:
                 print(
