@@ -853,7 +853,8 @@ def test_checkpoints_then_reevaluate_on_the_same_episodes(tmp_path, capsys):
     assert reused[-1]["variant"] == "n2" and reused[-1]["return_mean"] != 12345.0
     assert all(isinstance(r["timesteps"], int) and isinstance(r["episodes"], int) for r in reused)
     latest = run / storage.CHECKPOINTS / f"{steps[-1]}.zip"
-    os.utime(latest, (latest.stat().st_mtime + 10, latest.stat().st_mtime + 10))
+    newer = (run / "reevaluate.csv").stat().st_mtime + 10  # newer than the file, however long the run above took
+    os.utime(latest, (newer, newer))
     replayed = reevaluate.reevaluate_run(run, {}, last=1)
     assert [r["return_mean"] for r in replayed] == [
         float(by[steps[-1], "planner"]["return_mean"]),
