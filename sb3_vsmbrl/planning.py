@@ -61,6 +61,15 @@ class Plan(NamedTuple):
     score_steps: int
 
 
+def scorer_inputs(
+    rewards: th.Tensor, q_values: th.Tensor, alive: th.Tensor, score_steps: int
+) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+    """Time-major (H+1, B, M') rewards, Q-values and alive mask -> what a scorer reads: their first K + 1 steps
+    (K = ``score_steps``), time last, (B, M', K+1) each."""
+    r, q, a = (x[: score_steps + 1].permute(1, 2, 0) for x in (rewards, q_values, alive))
+    return r, q, a
+
+
 def _draw(generator: th.Generator | None, like: th.Tensor, *shape: int) -> th.Tensor:
     return th.randn(shape, generator=generator, device=like.device, dtype=th.float32)
 
@@ -220,9 +229,8 @@ def shoot(
     valid_draws = (ok_t | (alive_t == 0))[: K + 1].all(dim=0).reshape(B, R, N)  # (B, R, N)
     rewards = th.where(ok_t, rew_t, 0.0)  # (H+1, B, R*N)
     q_values = th.where(ok_t, q_t, 0.0)  # (H+1, B, R*N)
-    # Scorers take (..., K+1): the scored steps, time last.
-    scored = [x[: K + 1].permute(1, 2, 0) for x in (rewards, q_values, alive_t)]  # 3 x (B, R*N, K+1)
-    draw_scores = scorer(scored[0], scored[1], scored[2], gamma)
+    scored = scorer_inputs(rewards, q_values, alive_t, K)  # 3 x (B, R*N, K+1)
+    draw_scores = scorer(*scored, gamma)
     draw_scores = draw_scores.reshape(B, R, N)  # (B, R, N)
     valid_draws = valid_draws & th.isfinite(draw_scores)
     valid = valid_draws.all(dim=1)  # (B, N)

@@ -9,7 +9,7 @@ from typing import Any
 
 import torch as th
 
-from sb3_vsmbrl.planning import Plan
+from sb3_vsmbrl.planning import Plan, scorer_inputs
 from sb3_vsmbrl.scoring import SCORERS
 
 #: The counters of ``VSMBRL.plan_stats``, all 0 at the start (a zip saved before a counter existed gets it at 0).
@@ -129,14 +129,12 @@ def scorer_disagreement(plan: Plan, gamma: float) -> dict[str, th.Tensor]:
     """Share of envs where two of the built-in scorers would pick different candidates on the same rollouts (0-d
     tensors, read by the caller). With R > 1 draws per candidate, each scorer scores a candidate by the mean over its
     draws, as the plan did, on the steps the plan scored."""
-    r, K = plan.rollout, plan.score_steps
+    r = plan.rollout
     B, N = plan.scores.shape
-    rewards, q_values, alive = (x[: K + 1].permute(1, 2, 0) for x in (r.rewards, r.q_values, r.alive))  # (B, R*N, K+1)
+    scored = scorer_inputs(r.rewards, r.q_values, r.alive, plan.score_steps)  # 3 x (B, R*N, K+1)
     neg_inf = th.full_like(plan.scores, -th.inf)
     picks = {
-        name: th.where(plan.valid, fn(rewards, q_values, alive, gamma).reshape(B, -1, N).mean(dim=1), neg_inf).argmax(
-            dim=1
-        )  # (B,)
+        name: th.where(plan.valid, fn(*scored, gamma).reshape(B, -1, N).mean(dim=1), neg_inf).argmax(dim=1)  # (B,)
         for name, fn in SCORERS.items()
     }
     names = list(SCORERS)
