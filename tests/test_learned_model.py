@@ -104,6 +104,13 @@ def test_loss_window_is_the_mean_over_the_last_updates():
     assert window.mean() == (7.0 + 9.0 * 3) / 4
     window.add(2.0, 8)  # a call larger than the window is the window
     assert window.mean() == 2.0
+    # A call may weigh other updates than the SAC updates it spans (the imagined ones): the window counts the span.
+    spans = LossWindow(4)
+    spans.add(1.0, 3, span=2)
+    spans.add(5.0, 1, span=2)  # span 4: the first call leaves only when 4 remain without it
+    assert spans.mean() == (3.0 + 5.0) / 4
+    spans.add(9.0, 6, span=2)  # span 6: the first call leaves
+    assert spans.mean() == (5.0 + 9.0 * 6) / 7
 
 
 def test_training_diagnostics_losses_are_means_over_the_last_updates(tiny):

@@ -72,28 +72,32 @@ class PlanCounts:
 
 
 class LossWindow:
-    """The mean of a training loss over its last ``window`` updates, fed one train call at a time (the call's mean
-    loss and its number of updates): a figure for an evaluation row that one minibatch's loss, noisy by a factor of
-    ten from one update to the next, is not. A call is kept whole, so the mean may reach a little further back."""
+    """The mean of a training loss over the last ``window`` SAC updates, fed one train call at a time (the call's mean
+    loss, its number of updates, and the SAC updates it stands for): a figure for an evaluation row that one
+    minibatch's loss, noisy by a factor of ten from one update to the next, is not. A call is kept whole, so the mean
+    may reach a little further back."""
 
     def __init__(self, window: int = 1000) -> None:
         self.window = window
-        self._calls: deque[tuple[float, int]] = deque()  # (mean loss, updates) per train call, oldest first
-        self._updates = 0
+        # (mean loss, updates, SAC updates spanned) per train call, oldest first
+        self._calls: deque[tuple[float, int, int]] = deque()
+        self._span = 0
 
-    def add(self, mean: float, updates: int) -> None:
+    def add(self, mean: float, updates: int, span: int | None = None) -> None:
+        """``span``: the SAC updates the call stands for (the window's unit); None: ``updates`` (the SAC loss)."""
         if updates <= 0:
             return
-        self._calls.append((mean, updates))
-        self._updates += updates
-        while self._updates - self._calls[0][1] >= self.window:
-            self._updates -= self._calls.popleft()[1]
+        span = updates if span is None else span
+        self._calls.append((mean, updates, span))
+        self._span += span
+        while self._span - self._calls[0][2] >= self.window:
+            self._span -= self._calls.popleft()[2]
 
     def mean(self) -> float | None:
         """None before the first update."""
         if not self._calls:
             return None
-        return sum(mean * n for mean, n in self._calls) / self._updates
+        return sum(mean * n for mean, n, _ in self._calls) / sum(n for _, n, _ in self._calls)
 
 
 def log_plan(logger: Any, plan: Plan, elapsed: float, gamma: float, model_diagnostics: dict[str, float]) -> None:

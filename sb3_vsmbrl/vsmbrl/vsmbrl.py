@@ -389,7 +389,7 @@ class VSMBRL(SAC):
         self._fast_nets = PlannerNets()
         self._planner_policy = PlannerPolicy(self.policy, self._planned_actions)
         # The critic losses over the last 1000 SAC updates, on real (D2) and imagined (D1) minibatches
-        self._losses = {"critic_loss": LossWindow(1000), "imagined_critic_loss": LossWindow(1000 * self.n_trajectories)}
+        self._losses = {"critic_loss": LossWindow(1000), "imagined_critic_loss": LossWindow(1000)}
 
     def _fuse_adam(self) -> None:
         """Rebuild the actor's and critic's Adam with its fused kernel, when the user chose no optimizer settings.
@@ -689,8 +689,8 @@ class VSMBRL(SAC):
 
     def training_diagnostics(self) -> dict[str, float]:
         """What explains a run, for benchmarks and callbacks: the critic loss on real (D2) minibatches, its mean over
-        the last 1000 SAC updates, and on imagined (D1) ones, over the last 1000 N imagined updates (about the same
-        stretch of training), absent before the first update of each kind; the on-board model's latest fit figures
+        the last 1000 SAC updates, and on imagined (D1) ones, over the imagined updates of the same 1000 SAC updates,
+        absent before the first update of each kind; the on-board model's latest fit figures
         (``val_mse``: held-out error of the elites, in normalised units), the imagined updates per SAC update now,
         and the planner's counters (``mean_overridden`` of ``deterministic_plans``: how often a deterministic plan
         did not take the policy's mean action)."""
@@ -727,7 +727,10 @@ class VSMBRL(SAC):
             self._losses["critic_loss"].add(float(self.logger.name_to_value["train/critic_loss"]), gradient_steps)
         if self.dynamics_model is None:
             return
-        self._train_critic_imagined(self.n_imagined_updates(gradient_steps), self.imagined_batch_size or batch_size)
+        n_updates = self.n_imagined_updates(gradient_steps)
+        loss = self._train_critic_imagined(n_updates, self.imagined_batch_size or batch_size)
+        if loss is not None:
+            self._losses["imagined_critic_loss"].add(loss, n_updates, span=gradient_steps)
 
     def n_imagined_updates(self, gradient_steps: int) -> int:
         """Imagined critic updates for ``gradient_steps`` SAC updates: N each (paper §III-B), or
@@ -747,16 +750,18 @@ class VSMBRL(SAC):
         except TypeError:
             return None
 
-    def _train_critic_imagined(self, n_updates: int, batch_size: int) -> None:
+    def _train_critic_imagined(self, n_updates: int, batch_size: int) -> float | None:
         """``n_updates`` critic-only SAC updates on D1 (paper §III-B); targets use the model's reward and termination.
 
         The actor, the target critic and the entropy coefficient do not change during these updates, so all
         ``n_updates`` minibatches are drawn and their targets computed in one batched forward pass; the critic
         then takes its ``n_updates`` sequential gradient steps. This is the same computation as drawing and
         targeting each minibatch just before its step, only with fewer, larger matmuls.
+
+        :return: the updates' mean critic loss, None where none ran (no update asked for, or D1 short of a minibatch)
         """
         if n_updates == 0 or self.imagined_buffer.size() < batch_size:
-            return
+            return None
         if self.log_ent_coef is not None:
             ent_coef = th.exp(self.log_ent_coef.detach())
         else:
@@ -781,9 +786,9 @@ class VSMBRL(SAC):
             self.critic.optimizer.step()
             losses[i] = loss.detach()
         mean_loss = float(losses.mean())
-        self._losses["imagined_critic_loss"].add(mean_loss, n_updates)
         self.logger.record("train/imagined_critic_loss", mean_loss)
         self.logger.record("train/n_imagined_updates", n_updates, exclude="tensorboard")
+        return mean_loss
 
     def learn(
         self: SelfVSMBRL,
