@@ -49,6 +49,7 @@ def test_smoke_preset_end_to_end_then_resume(tmp_path, capsys):
         assert (returns > 5 * lengths).all()
         done = json.loads((out / spec.relpath / "done.json").read_text())
         assert done["fingerprint"] == spec.fingerprint() and done["code"] == learn.code_fingerprint()
+        assert done["source"] == learn.code_source()  # where the code came from: folder, commit, changes
         if spec.algo == "vsmbrl":
             assert done["plan_stats"]["calls"] > 0  # the planner really ran during training
         # Every episode, as SB3's EvalCallback stores them: one row per evaluation, the means are eval.csv's.
@@ -88,7 +89,9 @@ def test_smoke_preset_end_to_end_then_resume(tmp_path, capsys):
     table = (out / "table.md").read_text()
     assert table.count("On-board model: **ensemble**") == table.count("On-board model: **simulator**") == 3
     assert "SparseInvertedDoublePendulum-v5" in table and report.NOT_FOUND in table and "not run" not in table
-    assert f"{learn.code_fingerprint()} ({len(specs)} runs)" in table and "different code" not in table
+    source = report.source_label(learn.code_source())
+    assert f"{learn.code_fingerprint()} ({len(specs)} runs{'; ' + source if source else ''})" in table
+    assert "different code" not in table
     png = out / "curves_SparseInvertedDoublePendulum-v5.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
     diagnostics = (out / "diagnostics.md").read_text()
@@ -882,3 +885,38 @@ def test_checkpoints_then_reevaluate_on_the_same_episodes(tmp_path, capsys):
     shutil.rmtree(run / storage.CHECKPOINTS)
     with pytest.raises(ValueError, match="--checkpoints"):
         reevaluate.reevaluate_run(run, {})
+
+
+@pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
+def test_git_state_names_the_commit_and_uncommitted_changes(tmp_path):
+    from sb3_vsmbrl.benchmark.storage import describe_source, git_state
+
+    outside = tmp_path / "plain"
+    outside.mkdir()
+    assert git_state(outside) == {"path": str(outside.resolve()), "commit": None, "dirty": None}
+    assert describe_source("abc", git_state(outside)).endswith("(not in a git work tree)")
+
+    repo = tmp_path / "repo"
+    package = repo / "pkg"
+    package.mkdir(parents=True)
+    (package / "a.py").write_text("x = 1\n")
+    (repo / "other.txt").write_text("not the package\n")
+
+    def git(*args: str) -> str:
+        return subprocess.run(
+            ["git", "-c", "user.name=t", "-c", "user.email=t@t", *args], cwd=repo, check=True, capture_output=True, text=True
+        ).stdout.strip()
+
+    git("init", "-q")
+    git("add", "-A")
+    git("commit", "-qm", "one")
+    head = git("rev-parse", "HEAD")[:12]
+    assert git_state(package) == {"path": str(package.resolve()), "commit": head, "dirty": False}
+    (repo / "other.txt").write_text("changed outside the package\n")
+    assert git_state(package)["dirty"] is False  # only the package's own folder counts
+    (package / "new.py").write_text("y = 2\n")  # untracked counts
+    state = git_state(package)
+    assert state["commit"] == head and state["dirty"] is True
+    assert describe_source("abc", state) == f"code abc from {package.resolve()} (commit {head}, uncommitted changes)"
+    assert report.source_label(state) == f"commit {head} + uncommitted changes"
+    assert report.source_label({"commit": None}) == report.source_label(None) == ""

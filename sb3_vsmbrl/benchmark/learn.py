@@ -72,6 +72,8 @@ from sb3_vsmbrl.benchmark.storage import (
     EVAL_FIELDS,
     BadRun,
     code_fingerprint,
+    code_source,
+    describe_source,
     is_done,
     load_run,
     recorded_specs,
@@ -96,6 +98,8 @@ __all__ = [
     "RunSpec",
     "build_parser",
     "code_fingerprint",
+    "code_source",
+    "describe_source",
     "is_done",
     "load_hyperparams",
     "load_run",
@@ -139,6 +143,7 @@ def run_job(spec: RunSpec, run_dir: str | None = None, threads: int = 1, checkpo
 
     th.set_num_threads(threads)
     code = code_fingerprint()  # the code as it is when the run starts (and as this process imported it)
+    source = code_source()  # where that code came from: folder, commit, uncommitted changes
     out = Path(run_dir) if run_dir is not None else None
     rows: list[dict[str, float]] = []
     diagnostics: list[dict[str, float | None]] = []
@@ -201,6 +206,7 @@ def run_job(spec: RunSpec, run_dir: str | None = None, threads: int = 1, checkpo
         "host": platform.node(),
         "versions": {"sb3_vsmbrl": sb3_vsmbrl.__version__, "torch": th.__version__, "python": platform.python_version()},
         "code": code,
+        "source": source,
     }
     if spec.algo == "vsmbrl":
         done["plan_stats"] = dict(model.plan_stats)
@@ -322,6 +328,7 @@ def run_sweep(
     todo = [s for s in specs if not is_done(out / s.relpath, s)]
     status: dict[str, list[RunSpec]] = {"skipped": [s for s in specs if s not in todo], "finished": [], "failed": []}
     report(f"{len(specs)} runs: {len(status['skipped'])} already finished, {len(todo)} to run -> {out}")
+    report(describe_source(code_fingerprint(), code_source()))
     if checkpoints and status["skipped"]:
         report(f"--checkpoints: the {len(status['skipped'])} finished runs are not run again, so they get no checkpoints")
     if not todo:

@@ -78,6 +78,7 @@ class Curve:
     wall_time_s: float
     policy_returns: np.ndarray | None = None  # (T,), the actor alone; None for runs logged without it
     code: str = "unknown"  # learn.code_fingerprint() of the code that made the run
+    source: str = ""  # its commit from done.json's "source" ("commit X", "+ uncommitted changes"); "" when not recorded
     diagnostics: dict[str, np.ndarray] | None = None  # diagnostics.csv by column, (T,) each, NaN for an empty cell
     evaluations: Path | None = None  # the run's evaluations.npz, when it has one that matches eval.csv
 
@@ -99,6 +100,14 @@ class Summary:
     policy_std: float = math.nan
 
 
+def source_label(source: Any) -> str:
+    """``done.json``'s ``source`` (:func:`sb3_vsmbrl.benchmark.storage.code_source`) as the report names it: ``commit
+    X``, with ``+ uncommitted changes`` where the run's package folder had some; "" for runs that recorded no commit."""
+    if not isinstance(source, dict) or not source.get("commit"):
+        return ""
+    return f"commit {source['commit']}" + (" + uncommitted changes" if source.get("dirty") else "")
+
+
 def read_curve(run_dir: Path, spec: RunSpec) -> Curve:
     """Load ``eval.csv`` and ``done.json`` of a finished run.
 
@@ -113,6 +122,7 @@ def read_curve(run_dir: Path, spec: RunSpec) -> Curve:
         wall_time_s=float(done.get("wall_time_s", math.nan)),
         policy_returns=np.array([r["policy_return_mean"] for r in rows]),
         code=str(done.get("code", "unknown")),
+        source=source_label(done.get("source")),
         diagnostics=read_diagnostics(run_dir, timesteps),
         evaluations=check_evaluations(run_dir, timesteps),
     )
@@ -684,9 +694,15 @@ def aggregate(
             *markdown_table(summaries, "policy", None),
         ]
     codes: dict[str, int] = {}
+    sources: dict[str, set[str]] = {}
     for curve in curves:
         codes[curve.code] = codes.get(curve.code, 0) + 1
-    lines.append("Code of the runs (learn.code_fingerprint): " + ", ".join(f"{c} ({n} runs)" for c, n in codes.items()))
+        if curve.source:
+            sources.setdefault(curve.code, set()).add(curve.source)
+    lines.append(
+        "Code of the runs (learn.code_fingerprint): "
+        + ", ".join(f"{c} ({n} runs{''.join('; ' + x for x in sorted(sources.get(c, ())))})" for c, n in codes.items())
+    )
     if len(codes) > 1:
         lines.append("**The runs above come from different code; compare them with care.**")
     lines.append("")

@@ -14,6 +14,7 @@ import itertools
 import json
 import math
 import os
+import subprocess
 import warnings
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -27,6 +28,8 @@ __all__ = [
     "EVAL_FIELDS",
     "BadRun",
     "code_fingerprint",
+    "code_source",
+    "describe_source",
     "is_done",
     "load_run",
     "recorded_specs",
@@ -230,3 +233,44 @@ def code_fingerprint() -> str:
         digest.update(path.name.encode())
         digest.update(path.read_bytes())
     return digest.hexdigest()[:12]
+
+
+def git_state(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Where the files at ``path`` come from: the git commit checked out there and whether ``path`` has changes
+    against it (untracked files included). ``commit`` and ``dirty`` are None where ``path`` is in no git work tree
+    or git cannot run (an installed wheel, a machine without git)."""
+    state: dict[str, Any] = {"path": str(Path(path).resolve()), "commit": None, "dirty": None}
+
+    def git(*args: str) -> str:
+        return subprocess.run(
+            ["git", *args], cwd=state["path"], capture_output=True, text=True, check=True, timeout=30
+        ).stdout.strip()
+
+    try:
+        commit = git("rev-parse", "HEAD")
+        changes = git("status", "--porcelain", "--", ".")
+    except (OSError, subprocess.SubprocessError):
+        return state
+    state.update(commit=commit[:12], dirty=bool(changes))
+    return state
+
+
+@functools.cache
+def code_source() -> dict[str, Any]:
+    """:func:`git_state` of the package this process imported, taken once per process with
+    :func:`code_fingerprint`: it names the folder the code came from (a clone, or a working tree that is being
+    edited), its commit and whether it had uncommitted changes."""
+    import sb3_vsmbrl
+
+    return git_state(Path(sb3_vsmbrl.__file__).resolve().parent)
+
+
+def describe_source(code: str, source: Mapping[str, Any]) -> str:
+    """One line on the code a sweep runs, e.g. ``code 1a2b3c4d5e6f from /repo/sb3_vsmbrl (commit ce7611d0a1b2,
+    uncommitted changes)``: printed when a sweep starts, so a run meant for a clean clone that imports a working
+    tree being edited shows it at once."""
+    if source.get("commit") is None:
+        where = "not in a git work tree"
+    else:
+        where = f"commit {source['commit']}" + (", uncommitted changes" if source.get("dirty") else ", no uncommitted changes")
+    return f"code {code} from {source.get('path')} ({where})"
