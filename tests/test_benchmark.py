@@ -89,7 +89,7 @@ def test_smoke_preset_end_to_end_then_resume(tmp_path, capsys):
     table = (out / "table.md").read_text()
     assert table.count("On-board model: **ensemble**") == table.count("On-board model: **simulator**") == 3
     assert "SparseInvertedDoublePendulum-v5" in table and report.NOT_FOUND in table and "not run" not in table
-    source = report.source_label(learn.code_source())
+    source = storage.source_label(learn.code_source())
     assert f"{learn.code_fingerprint()} ({len(specs)} runs{'; ' + source if source else ''})" in table
     assert "different code" not in table
     png = out / "curves_SparseInvertedDoublePendulum-v5.png"
@@ -917,6 +917,6 @@ def test_git_state_names_the_commit_and_uncommitted_changes(tmp_path):
     (package / "new.py").write_text("y = 2\n")  # untracked counts
     state = git_state(package)
     assert state["commit"] == head and state["dirty"] is True
-    assert describe_source("abc", state) == f"code abc from {package.resolve()} (commit {head}, uncommitted changes)"
-    assert report.source_label(state) == f"commit {head} + uncommitted changes"
-    assert report.source_label({"commit": None}) == report.source_label(None) == ""
+    assert describe_source("abc", state) == f"code abc from {package.resolve()} (commit {head} + uncommitted changes)"
+    assert storage.source_label(state) == f"commit {head} + uncommitted changes"
+    assert storage.source_label({"commit": None}) == storage.source_label(None) == ""

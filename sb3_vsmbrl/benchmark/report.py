@@ -44,7 +44,7 @@ import numpy as np
 import yaml
 
 from sb3_vsmbrl.benchmark.specs import DYNAMICS, SCORINGS, VARIANT_SEP, RunSpec, parse_method, split_variant
-from sb3_vsmbrl.benchmark.storage import DIAGNOSTIC_FIELDS, BadRun, load_run
+from sb3_vsmbrl.benchmark.storage import DIAGNOSTIC_FIELDS, BadRun, load_run, source_label
 
 #: The paper's Table I (Sum-Val, Sum-R-Val, Sum-R: value_sum, reward_value, reward_sum; exact simulator), the
 #: default of ``--paper-results``.
@@ -78,7 +78,7 @@ class Curve:
     wall_time_s: float
     policy_returns: np.ndarray | None = None  # (T,), the actor alone; None for runs logged without it
     code: str = "unknown"  # learn.code_fingerprint() of the code that made the run
-    source: str = ""  # its commit from done.json's "source" ("commit X", "+ uncommitted changes"); "" when not recorded
+    source: str = ""  # storage.source_label of done.json's "source": "commit X [+ uncommitted changes]", or ""
     diagnostics: dict[str, np.ndarray] | None = None  # diagnostics.csv by column, (T,) each, NaN for an empty cell
     evaluations: Path | None = None  # the run's evaluations.npz, when it has one that matches eval.csv
 
@@ -98,14 +98,6 @@ class Summary:
     wall_time_s: float
     policy_mean: float = math.nan
     policy_std: float = math.nan
-
-
-def source_label(source: Any) -> str:
-    """``done.json``'s ``source`` (:func:`sb3_vsmbrl.benchmark.storage.code_source`) as the report names it: ``commit
-    X``, with ``+ uncommitted changes`` where the run's package folder had some; "" for runs that recorded no commit."""
-    if not isinstance(source, dict) or not source.get("commit"):
-        return ""
-    return f"commit {source['commit']}" + (" + uncommitted changes" if source.get("dirty") else "")
 
 
 def read_curve(run_dir: Path, spec: RunSpec) -> Curve:

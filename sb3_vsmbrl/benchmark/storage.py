@@ -33,6 +33,7 @@ __all__ = [
     "is_done",
     "load_run",
     "recorded_specs",
+    "source_label",
     "write_run",
 ]
 
@@ -265,12 +266,17 @@ def code_source() -> dict[str, Any]:
     return git_state(Path(sb3_vsmbrl.__file__).resolve().parent)
 
 
+def source_label(source: Any) -> str:
+    """A run's ``source`` (:func:`code_source`, as ``done.json`` records it) in words: ``commit X``, with ``+
+    uncommitted changes`` where the package folder had some; "" where no commit is recorded (no git work tree, or
+    a run of code before ``source`` existed)."""
+    if not isinstance(source, Mapping) or not source.get("commit"):
+        return ""
+    return f"commit {source['commit']}" + (" + uncommitted changes" if source.get("dirty") else "")
+
+
 def describe_source(code: str, source: Mapping[str, Any]) -> str:
-    """One line on the code a sweep runs, e.g. ``code 1a2b3c4d5e6f from /repo/sb3_vsmbrl (commit ce7611d0a1b2,
+    """One line on the code a sweep runs, e.g. ``code 1a2b3c4d5e6f from /repo/sb3_vsmbrl (commit ce7611d0a1b2 +
     uncommitted changes)``: printed when a sweep starts, so a run meant for a clean clone that imports a working
     tree being edited shows it at once."""
-    if source.get("commit") is None:
-        where = "not in a git work tree"
-    else:
-        where = f"commit {source['commit']}" + (", uncommitted changes" if source.get("dirty") else ", no uncommitted changes")
-    return f"code {code} from {source.get('path')} ({where})"
+    return f"code {code} from {source.get('path')} ({source_label(source) or 'not in a git work tree'})"
