@@ -77,6 +77,7 @@ from sb3_vsmbrl.benchmark.storage import (
     is_done,
     load_run,
     recorded_specs,
+    source_label,
     write_run,
 )
 
@@ -112,6 +113,7 @@ __all__ = [
     "run_job",
     "run_sweep",
     "select_methods",
+    "source_label",
     "split_variant",
     "write_run",
 ]
