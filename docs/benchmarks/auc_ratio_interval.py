@@ -1,12 +1,13 @@
 """How sure is an AUC ratio of two methods over few seeds? A percentile bootstrap over seeds.
 
-    python docs/benchmarks/auc_ratio_interval.py FOLDER ENV METHOD [BASELINE] [--resamples N]
+    python docs/benchmarks/auc_ratio_interval.py FOLDER ENV METHOD [BASELINE] [--resamples N] [--budget STEPS]
 
 Reads FOLDER/runs/ENV/{METHOD,BASELINE}/seed*/eval.csv (BASELINE defaults to ``sac``), computes each seed's AUC as
 the harness's table does (``sb3_vsmbrl.benchmark.report.normalized_auc``: the mean evaluation return over the run),
 and prints the ratio of the two methods' mean AUCs with the 2.5 / 50 / 97.5 percentiles of that ratio when both
 methods' seeds are resampled with replacement (N = 20 000 resamples, seed 0), and the share of resamples at or above
-1.3.
+1.3. With ``--budget``, each run is cut at that many env steps first (as ``summarise_learned.py`` cuts them), so
+runs of different lengths, or one still running, compare over the same stretch; a run short of it is an error.
 """
 
 import argparse
@@ -19,9 +20,16 @@ import numpy as np
 from sb3_vsmbrl.benchmark.report import normalized_auc
 
 
-def auc(path: str) -> float:
+def auc(path: str, budget: float | None = None) -> float:
     rows = list(csv.DictReader(open(path)))
-    return normalized_auc(np.array([float(r["timesteps"]) for r in rows]), np.array([float(r["return_mean"]) for r in rows]))
+    t = np.array([float(r["timesteps"]) for r in rows])
+    y = np.array([float(r["return_mean"]) for r in rows])
+    if budget is not None:
+        if t[-1] < budget:
+            raise SystemExit(f"{path}: ends at {t[-1]:.0f} steps, short of --budget {budget:.0f}")
+        keep = t <= budget
+        t, y = t[keep], y[keep]
+    return normalized_auc(t, y)
 
 
 def main() -> None:
@@ -31,13 +39,14 @@ def main() -> None:
     parser.add_argument("method")
     parser.add_argument("baseline", nargs="?", default="sac")
     parser.add_argument("--resamples", type=int, default=20_000)
+    parser.add_argument("--budget", type=float, default=None, help="cut every run at this many env steps")
     args = parser.parse_args()
     aucs = {}
     for name in (args.method, args.baseline):
         paths = sorted(glob.glob(os.path.join(args.folder, "runs", args.env, name, "seed*", "eval.csv")))
         if not paths:
             raise SystemExit(f"no runs of {name} under {args.folder}/runs/{args.env}")
-        aucs[name] = np.array([auc(p) for p in paths])
+        aucs[name] = np.array([auc(p, args.budget) for p in paths])
     a, b = aucs[args.method], aucs[args.baseline]
     rng = np.random.default_rng(0)
     ratios = rng.choice(a, (args.resamples, a.size)).mean(1) / rng.choice(b, (args.resamples, b.size)).mean(1)
