@@ -22,6 +22,7 @@ from sb3_vsmbrl.buffers import ImaginedReplayBuffer
 from sb3_vsmbrl.dynamics import DYNAMICS
 from sb3_vsmbrl.dynamics.base import OnboardModel, check_kwargs, is_int, resolved_kwargs
 from sb3_vsmbrl.dynamics.ensemble import host_reads_free
+from sb3_vsmbrl.dynamics.error import error_horizon, open_loop_error, recent_segments
 from sb3_vsmbrl.envs.termination import TerminationFn, get_termination_fn, nondefault_kwargs
 from sb3_vsmbrl.optim import fused_adam_supported
 from sb3_vsmbrl.planning import Plan, PolicyFn, ValueFn, shoot
@@ -101,6 +102,7 @@ SETTINGS = (
     "eval_n_trajectories",
     "eval_horizon",
     "imagined_horizon",
+    "imagined_error_bound",
 )
 
 
@@ -156,6 +158,20 @@ def check_settings(**settings: Any) -> None:
         raise ValueError(f"common_noise must be True or False, got {settings['common_noise']!r}")
     if settings["planning"] and settings["use_sde"]:
         raise ValueError("use_sde=True is not supported with planning=True: the planner draws its own Gaussian noise")
+    bound = settings["imagined_error_bound"]
+    if bound is not None:
+        if isinstance(bound, bool) or not isinstance(bound, (int, float, np.integer, np.floating)) or not 0.0 < bound < np.inf:
+            raise ValueError(f"imagined_error_bound must be None or a finite number > 0, got {bound!r}")
+        if settings["imagined_horizon"] is None or settings["imagined_horizon"] <= settings["horizon"]:
+            raise ValueError(
+                f"imagined_error_bound={bound!r} needs imagined_horizon > horizon={settings['horizon']}, got "
+                f"imagined_horizon={settings['imagined_horizon']!r}: it sets the training rollouts' length between the two"
+            )
+        if settings["dynamics"] != "ensemble":
+            raise ValueError(
+                f"imagined_error_bound={bound!r} is for a learned model (dynamics='ensemble'), got "
+                f"dynamics={settings['dynamics']!r}: the exact simulator has no error to measure (set imagined_horizon alone)"
+            )
     termination_fn = settings["termination_fn"]
     if termination_fn is not None and not callable(termination_fn):
         raise ValueError(f"termination_fn must be a callable (obs, actions, next_obs) -> bool tensor, got {termination_fn!r}")
@@ -220,6 +236,14 @@ class VSMBRL(SAC):
         N (``imagined_horizon`` + 1) transitions per env step, reaching further from the real states, for the
         model steps and critic pass of the longer rollout. Deterministic plans (evaluation, deployment) are
         unchanged. Opt-in; it separates longer imagined data from longer plans (``horizon=8`` changes both)
+    :param imagined_error_bound: epsilon > 0, with ``imagined_horizon`` > ``horizon`` and the learned ensemble: the
+        training rollouts go only as far beyond ``horizon`` (up to ``imagined_horizon``) as the model's measured
+        open-loop error stays within epsilon. Before each refit, the model is stepped from the real states of the
+        transitions collected since the last one, with the actions actually taken, and compared with the real
+        states: the median RMS error over the observation's dims, each in units of its std in the replay buffer
+        (:mod:`sb3_vsmbrl.dynamics.error`). The rollouts then take the largest h whose errors after
+        ``horizon`` + 1..h steps are all within epsilon, until the next refit; ``horizon`` until the first
+        measurement. None (the default) keeps ``imagined_horizon`` fixed. Opt-in; measured in docs/benchmarks.md
     :param eval_horizon: model steps of a deterministic plan (evaluation, deployment); None uses ``horizon`` (the
         paper). Training plans, D1 and the imagined updates keep ``horizon``, so ``VSMBRL.load(path, eval_horizon=8)``
         sets how far a trained agent looks ahead when it acts (H = 8 takes 1.6x the latency of H = 4 at N = 4 in
@@ -279,6 +303,7 @@ class VSMBRL(SAC):
         eval_n_trajectories: int | None = None,
         eval_horizon: int | None = None,
         imagined_horizon: int | None = None,
+        imagined_error_bound: float | None = None,
         termination_fn: TerminationFn | None = None,
         env_id: str | None = None,
         dynamics_kwargs: dict[str, Any] | None = None,
@@ -348,6 +373,7 @@ class VSMBRL(SAC):
         self.eval_n_trajectories = eval_n_trajectories
         self.eval_horizon = eval_horizon
         self.imagined_horizon = imagined_horizon
+        self.imagined_error_bound = imagined_error_bound
         self.termination_fn = termination_fn
         self.env_id = env_id
         self.dynamics_kwargs = dynamics_kwargs or {}
@@ -381,6 +407,13 @@ class VSMBRL(SAC):
         self._collecting = False
         self._last_model_fit: int = getattr(self, "_last_model_fit", -(10**18))
         self._first_model_fit: int | None = getattr(self, "_first_model_fit", None)
+        #: the training rollouts' horizon that ``imagined_error_bound`` chose at the last refit (None: not yet)
+        self._error_horizon: int | None = getattr(self, "_error_horizon", None)
+        #: (K,) the learned model's open-loop error after 1..K steps, measured before the last refit (None: not yet)
+        self._open_loop_error: np.ndarray | None = None
+        # Its own stream, so measuring draws nothing from the streams training uses.
+        self._error_generator = th.Generator(device=self.device)
+        self._error_generator.manual_seed(self._plan_seed + 1)
         self._announced_ready: bool | None = None
         self._warned_fallback = False
         self._planned_since_dump = False
@@ -521,8 +554,15 @@ class VSMBRL(SAC):
 
     @property
     def rollout_horizon(self) -> int:
-        """Model steps of a training rollout's plan: ``imagined_horizon``, or ``horizon`` when that is None."""
-        return self.horizon if self.imagined_horizon is None else self.imagined_horizon
+        """Model steps of a training rollout's plan: ``imagined_horizon``, or ``horizon`` when that is None; with
+        ``imagined_error_bound``, the horizon between the two that the last measurement allowed."""
+        if self.imagined_horizon is None:
+            return self.horizon
+        if self.imagined_error_bound is None:
+            return self.imagined_horizon
+        if self._error_horizon is None:
+            return self.horizon
+        return max(self.horizon, min(self._error_horizon, self.imagined_horizon))
 
     def _sync_normalization(self) -> None:
         """Hand the on-board model the VecNormalize statistics, so a learned model's termination functions read raw
@@ -682,10 +722,31 @@ class VSMBRL(SAC):
             # (a learn() call that resets num_timesteps starts the schedule over)
             and not 0 <= self.num_timesteps - self._last_model_fit < self.model_train_freq
         ):
+            if self.dynamics == "ensemble" and self.dynamics_model.ready():
+                self._measure_open_loop_error()
             self.dynamics_model.fit(self.replay_buffer, self.logger, self._vec_normalize_env)
             self._last_model_fit = self.num_timesteps
             if self._first_model_fit is None:
                 self._first_model_fit = self.num_timesteps
+
+    def _measure_open_loop_error(self) -> None:
+        """The learned model's open-loop error on the real transitions collected since its last refit, which it has
+        not been fitted on (:mod:`sb3_vsmbrl.dynamics.error`), after 1..K steps, K the longest training rollout
+        allowed; with ``imagined_error_bound``, the training rollouts' horizon until the next refit."""
+        assert self.dynamics_model is not None
+        longest = max(self.horizon, self.imagined_horizon or 0, 1)
+        segments = recent_segments(
+            self.replay_buffer, (self.num_timesteps - self._last_model_fit) // self.n_envs, longest, self._vec_normalize_env
+        )
+        if segments is None:
+            return
+        errors = open_loop_error(self.dynamics_model, segments, self._error_generator, self.device)  # (K,)
+        self._open_loop_error = errors
+        self.logger.record("dynamics/open_loop_error_h", float(errors[max(self.horizon, 1) - 1]))
+        self.logger.record("dynamics/open_loop_error_max", float(errors[-1]))
+        if self.imagined_error_bound is not None and self.imagined_horizon is not None:
+            self._error_horizon = error_horizon(errors, float(self.imagined_error_bound), self.horizon, self.imagined_horizon)
+            self.logger.record("train/rollout_horizon", self.rollout_horizon)
 
     def training_diagnostics(self) -> dict[str, float]:
         """What explains a run, for benchmarks and callbacks: the critic loss on real (D2) minibatches, its mean over
@@ -698,6 +759,10 @@ class VSMBRL(SAC):
         if self.dynamics_model is not None:
             out.update({f"model_{k}": float(v) for k, v in self.dynamics_model.diagnostics().items()})
             out["imagined_updates_per_step"] = float(self.n_imagined_updates(1))
+            out["rollout_horizon"] = float(self.rollout_horizon)
+            if self._open_loop_error is not None:
+                out["open_loop_error_h"] = float(self._open_loop_error[max(self.horizon, 1) - 1])
+                out["open_loop_error_max"] = float(self._open_loop_error[-1])
         out.update({k: float(v) for k, v in self.plan_stats.items()})
         return out
 
@@ -817,6 +882,8 @@ class VSMBRL(SAC):
             "imagined_buffer",
             "scorer",
             "_train_generator",
+            "_error_generator",
+            "_open_loop_error",
             "_collecting",
             "_announced_ready",
             "_fast_nets",
