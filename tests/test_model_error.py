@@ -31,7 +31,12 @@ def walk_buffer(n_steps: int, n_envs: int = 1, episode: int = 1000, size: int = 
     """A buffer of s' = s + a in 2 dims, episodes of ``episode`` steps starting at 0."""
     box = spaces.Box(-np.inf, np.inf, (2,), np.float32)
     rb = ReplayBuffer(
-        size, box, spaces.Box(-1, 1, (2,), np.float32), "cpu", n_envs=n_envs, optimize_memory_usage=omu,
+        size,
+        box,
+        spaces.Box(-1, 1, (2,), np.float32),
+        "cpu",
+        n_envs=n_envs,
+        optimize_memory_usage=omu,
         handle_timeout_termination=False,
     )
     rng = np.random.default_rng(0)
@@ -151,5 +156,5 @@ def test_every_ensemble_run_measures_its_open_loop_error_without_changing_its_tr
 
 
 def test_the_simulator_takes_no_error_bound():
-    with pytest.raises(ValueError, match="imagined_error_bound=0.1 is for a learned model"):
+    with pytest.raises(ValueError, match=r"imagined_error_bound=0\.1 is for a learned model"):
         VSMBRL("MlpPolicy", "InvertedPendulum-v5", dynamics="simulator", imagined_horizon=8, imagined_error_bound=0.1)

@@ -75,6 +75,7 @@ def main() -> None:
         buffer = collect(agent, args.env_id, args.steps, args.seed)
         seg = recent_segments(buffer, args.steps, args.k)
         assert seg is not None
+        assert agent.dynamics_model is not None
         errors = open_loop_error(agent.dynamics_model, seg, th.Generator().manual_seed(args.seed), "cpu")
         spread = disagreement(agent, seg.obs, seg.actions, seg.scale, args.seed)
         spread = np.array([np.median(spread[seg.valid[:, k], k]) for k in range(args.k)])
