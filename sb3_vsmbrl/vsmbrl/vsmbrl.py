@@ -753,6 +753,8 @@ class VSMBRL(SAC):
         the last 1000 SAC updates, and on imagined (D1) ones, over the imagined updates of the same 1000 SAC updates,
         absent before the first update of each kind; the on-board model's latest fit figures
         (``val_mse``: held-out error of the elites, in normalised units), the imagined updates per SAC update now,
+        the training rollouts' horizon (``rollout_horizon``), the model's open-loop error after H steps and after the
+        longest training rollout allowed (``open_loop_error_h``, ``open_loop_error_max``, once measured),
         and the planner's counters (``mean_overridden`` of ``deterministic_plans``: how often a deterministic plan
         did not take the policy's mean action)."""
         out = {key: mean for key, window in self._losses.items() if (mean := window.mean()) is not None}
