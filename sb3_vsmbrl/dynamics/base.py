@@ -79,6 +79,25 @@ class OnboardModel(abc.ABC):
         that plans from observations alone ignores it."""
 
 
+def normalising_std(x: th.Tensor) -> th.Tensor:
+    """(n, d) -> (d,) standard deviations for normalising, 1 where a column is (nearly) constant.
+
+    A column that is constant in the data (a contact force that is 0 until a joint hits its limit, say) must not be
+    divided by a tiny std: the first non-zero value would become a huge input, target or error.
+    """
+    std = x.std(0, unbiased=False)
+    return th.where(std < 1e-4, th.ones_like(std), std)
+
+
+def next_observations(replay_buffer: Any, rows: np.ndarray, envs: Any = slice(None)) -> np.ndarray:
+    """The next observations of rows ``rows`` (env columns ``envs``) of SB3's replay buffer: the stored ones, or with
+    ``optimize_memory_usage`` the row after each, which is the next observation only within an episode and not at
+    the ring's oldest row (the caller masks those)."""
+    if replay_buffer.optimize_memory_usage:
+        return replay_buffer.observations[(rows + 1) % replay_buffer.buffer_size, envs]
+    return replay_buffer.next_observations[rows, envs]
+
+
 def is_int(value: Any) -> bool:
     """An integer setting (numpy integers count; a bool does not)."""
     return not isinstance(value, bool) and isinstance(value, (int, np.integer))

@@ -16,7 +16,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from sb3_vsmbrl.cache import VersionCache
-from sb3_vsmbrl.dynamics.base import ModelStep, OnboardModel, is_int
+from sb3_vsmbrl.dynamics.base import ModelStep, OnboardModel, is_int, next_observations, normalising_std
 from sb3_vsmbrl.envs.termination import TerminationFn
 from sb3_vsmbrl.optim import fused_adam_supported
 
@@ -217,16 +217,6 @@ def _note_fitted(module: ProbabilisticEnsemble, incompatible_keys: Any) -> None:
     module._cache_inputs = None
 
 
-def _scale(x: th.Tensor) -> th.Tensor:
-    """(n, d) -> (d,) standard deviations for normalising, 1 where a column is (nearly) constant.
-
-    A column that is constant in the training data (a contact force that is 0 until a joint hits its limit,
-    say) must not be divided by a tiny std: the first non-zero value would become a huge input or target.
-    """
-    std = x.std(0, unbiased=False)
-    return th.where(std < 1e-4, th.ones_like(std), std)
-
-
 class EnsembleDynamics(OnboardModel):
     """The ensemble behind the planner's interface, with its training loop on real data (D2).
 
@@ -356,9 +346,9 @@ class EnsembleDynamics(OnboardModel):
         hold, train = order[:n_hold], order[n_hold:]
         with th.no_grad():
             model.in_mean.copy_(x_all[train].mean(0))
-            model.in_std.copy_(_scale(x_all[train]))
+            model.in_std.copy_(normalising_std(x_all[train]))
             model.out_mean.copy_(y_all[train].mean(0))
-            model.out_std.copy_(_scale(y_all[train]))
+            model.out_std.copy_(normalising_std(y_all[train]))
         y_norm = (y_all - model.out_mean) / model.out_std  # (n, O)
         x_hold, y_hold = x_all[hold], y_norm[hold]
         E, n_train = model.n_members, train.shape[0]
@@ -437,10 +427,7 @@ class EnsembleDynamics(OnboardModel):
             flat = np.random.choice(flat, self.max_train_samples, replace=False)
         t, e = flat // n_envs, flat % n_envs
         obs = replay_buffer.observations[t, e].reshape(len(flat), -1)
-        if replay_buffer.optimize_memory_usage:
-            next_obs = replay_buffer.observations[(t + 1) % replay_buffer.buffer_size, e].reshape(len(flat), -1)
-        else:
-            next_obs = replay_buffer.next_observations[t, e].reshape(len(flat), -1)
+        next_obs = next_observations(replay_buffer, t, e).reshape(len(flat), -1)
         actions = replay_buffer.actions[t, e].reshape(len(flat), -1)
         rewards = replay_buffer.rewards[t, e].reshape(-1)
         if vec_normalize_env is not None:

@@ -17,7 +17,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch as th
 
-from sb3_vsmbrl.dynamics.base import OnboardModel
+from sb3_vsmbrl.dynamics.base import OnboardModel, next_observations, normalising_std
 
 #: Fewer valid segments than this at a step leave its error unmeasured (NaN).
 MIN_SEGMENTS = 10
@@ -50,10 +50,7 @@ def recent_segments(replay_buffer: Any, n_rows: int, n_steps: int, vec_normalize
     K, E = int(n_steps), replay_buffer.n_envs
     rows = (replay_buffer.pos - T + np.arange(T)) % replay_buffer.buffer_size  # (T,) oldest first
     obs = replay_buffer.observations[rows].astype(np.float64)  # (T, E, S)
-    if omu:
-        next_obs = replay_buffer.observations[(rows + 1) % replay_buffer.buffer_size].astype(np.float64)
-    else:
-        next_obs = replay_buffer.next_observations[rows].astype(np.float64)
+    next_obs = next_observations(replay_buffer, rows).astype(np.float64)  # (T, E, S)
     actions = replay_buffer.actions[rows].reshape(T, E, -1)  # (T, E, A)
     dones = replay_buffer.dones[rows].reshape(T, E) != 0  # (T, E)
     obs, next_obs = obs.reshape(T, E, -1), next_obs.reshape(T, E, -1)
@@ -63,8 +60,7 @@ def recent_segments(replay_buffer: Any, n_rows: int, n_steps: int, vec_normalize
     if vec_normalize_env is not None:
         obs, next_obs = vec_normalize_env.normalize_obs(obs), vec_normalize_env.normalize_obs(next_obs)
         stored = vec_normalize_env.normalize_obs(stored)
-    std = stored.std(axis=0)
-    scale = np.where(std < 1e-4, 1.0, std)  # (S,)
+    scale = normalising_std(th.as_tensor(stored)).numpy()  # (S,)
     # ends[r] = episode ends among rows before r (exclusive prefix count), per column: (T + 1, E)
     ends = np.concatenate([np.zeros((1, E)), np.cumsum(dones, axis=0)]).astype(np.int64)
     i, j = np.arange(T)[:, None], np.arange(K)[None, :]
