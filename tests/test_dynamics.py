@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch as th
 
+import sb3_vsmbrl.dynamics.ensemble as ensemble_module
 from sb3_vsmbrl.dynamics.ensemble import EnsembleDynamics, EnsembleLinear, ProbabilisticEnsemble
 from sb3_vsmbrl.envs.termination import never_terminates
 
@@ -112,11 +113,13 @@ def _replayed_sample(ens, obs, act, noise):
     return (mean[member, rows] + (0.5 * logvar[member, rows]).exp() * rows_noise[:, 1:]) * ens.out_std + ens.out_mean
 
 
+@pytest.mark.parametrize("host_reads", [True, False])
 @pytest.mark.parametrize("groups", [1, 2, 7, 70])
-def test_ts1_uses_the_elites_exactly(groups):
-    """sample() must equal running the chosen elite's own network on each row, for one draw shared by all rows,
-    a few groups (one elite per group, gathered weights) and one draw per row (every elite, then a gather), and
-    follow weight changes."""
+def test_ts1_uses_the_elites_exactly(groups, host_reads, monkeypatch):
+    """sample() must equal running the chosen elite's own network on each row, for one draw shared by all rows and
+    for many groups: on the CPU each drawn elite on its own rows; where host reads cost (an accelerator), gathered
+    weights per group up to GATHER_GROUPS, then every elite on every row and a gather. And follow weight changes."""
+    monkeypatch.setattr(ensemble_module, "host_reads_free", lambda device: host_reads)
     th.manual_seed(0)
     ens = ProbabilisticEnsemble(3, 2, n_members=4, n_elites=2, hidden_size=8, n_layers=2)
     ens.elites.copy_(th.tensor([3, 1]))
@@ -135,6 +138,18 @@ def test_ts1_uses_the_elites_exactly(groups):
             ens.hidden[0].weight.add_(0.5)
             ens.in_std.mul_(2.0)
             ens.out_mean.add_(1.0)
+
+
+def test_many_groups_with_an_elite_no_row_picks():
+    """On the CPU's per-elite path, an elite that no row draws is skipped and every row still gets its own."""
+    th.manual_seed(1)
+    ens = ProbabilisticEnsemble(3, 2, n_members=3, n_elites=3, hidden_size=8, n_layers=2)
+    obs, act = th.randn(80, 3), th.randn(80, 2)
+    noise = th.randn(80, 1 + 4, generator=th.Generator().manual_seed(3))
+    noise[:, 0] = th.where(noise[:, 0] > 0, 3.0, -3.0)  # slots 0 and 2 only
+    delta, reward = ens.sample(obs, act, noise)
+    expected = _replayed_sample(ens, obs, act, noise)
+    assert th.allclose(delta, expected[:, :3], atol=1e-5) and th.allclose(reward, expected[:, 3], atol=1e-5)
 
 
 def test_sampling_follows_replaced_tensors():

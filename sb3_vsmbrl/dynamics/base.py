@@ -68,6 +68,9 @@ class OnboardModel(abc.ABC):
     #: by their ``state_dict``; an exact model has none.
     saved_state: tuple[str, ...] = ()
 
+    #: ``dynamics_kwargs`` keys that set the shapes of the saved state: a loaded agent keeps its saved values.
+    shape_kwargs: tuple[str, ...] = ()
+
     def set_obs_normalization(self, stats: tuple[th.Tensor, th.Tensor] | None) -> None:  # noqa: B027
         """The training env's VecNormalize observation ``(mean, std)``, each (S,), or None for raw observations;
         the agent calls it before every plan. A model that reads observations in the env's own units (a learned
@@ -120,11 +123,12 @@ def resolved_kwargs(cls: type, kwargs: dict[str, Any], fixed: tuple[str, ...]) -
     return {**defaults, **kwargs}
 
 
-def check_kwargs(cls: type, kwargs: dict[str, Any], fixed: tuple[str, ...]) -> None:
+def check_kwargs(cls: type, kwargs: dict[str, Any], fixed: tuple[str, ...], hint: str = "") -> None:
     """Unknown ``dynamics_kwargs`` keys are an error naming the keys the chosen model takes.
 
     :param fixed: the constructor arguments the agent passes itself, which ``dynamics_kwargs`` may not set
+    :param hint: appended to the error
     """
     unknown, allowed = unknown_arguments(cls, kwargs, fixed)
     if unknown:
-        raise ValueError(f"dynamics_kwargs: {unknown} are not settings of {cls.__name__}; it takes {allowed}")
+        raise ValueError(f"dynamics_kwargs: {unknown} are not settings of {cls.__name__}; it takes {allowed}{hint}")

@@ -152,8 +152,9 @@ class ProbabilisticEnsemble(nn.Module):
         mean, logvar = th.baddbmm(layers[-1][1], h, layers[-1][0]).chunk(2, dim=-1)
         return mean, self._bound_logvar(logvar)
 
-    #: Up to this many groups of rows, each gathers its elite's weights (G weight copies); beyond, every elite runs on
-    #: every row (K times the matmuls). Measured at 8 envs, N = 64: 2x faster than switching at G > K.
+    #: On an accelerator, up to this many groups of rows each gather their elite's weights (G weight copies); beyond,
+    #: every elite runs on every row (K times the matmuls). Measured on the CPU at 8 envs, N = 64: 2x faster than
+    #: switching at G > K (the CPU now runs each elite on its own rows instead).
     GATHER_GROUPS = 64
 
     def sample(
@@ -175,22 +176,28 @@ class ProbabilisticEnsemble(nn.Module):
         per = M // G
         pick = (0.5 * (1.0 + th.erf(noise[:, 0] / math.sqrt(2.0))) * K).long().clamp_(0, K - 1)  # (G,) elite slot
         layers, per_elite, out_std = self._elite_layers()
-        if G == 1 and host_reads_free(x.device):
-            # One draw for every row (common noise, one env): the elite's own layers, plain matmuls.
-            # (Reading the index is free on the CPU; on an accelerator the gather below avoids a sync.)
-            elite = per_elite[int(pick[0])]
-            h = x
-            for weight, bias in elite[:-1]:
-                h = F.silu(th.addmm(bias, h, weight))
-            head = th.addmm(elite[-1][1], h, elite[-1][0])  # (M, 2 O)
+        if host_reads_free(x.device):
+            # On the CPU, where reading the picks costs nothing: each drawn elite runs its own layers, plain matmuls,
+            # on its own rows only (measured 3-12x faster than gathering G weight sets, docs/benchmarks.md).
+            if G == 1:  # one draw for every row (common noise, one env)
+                head = _elite_head(per_elite[int(pick[0])], x)  # (M, 2 O)
+            else:
+                row_pick = pick.repeat_interleave(per)  # (M,) elite slot of each row
+                head = x.new_empty(M, 2 * (self.obs_dim + 1))  # (M, 2 O)
+                for k, elite in enumerate(per_elite):
+                    idx = (row_pick == k).nonzero().squeeze(1)  # (M_k,)
+                    if idx.numel() > 0:
+                        head.index_copy_(0, idx, _elite_head(elite, x.index_select(0, idx)))
         elif G <= self.GATHER_GROUPS:
-            # Each group runs its own elite on its own rows: one batched matmul over G gathered weight sets.
+            # On an accelerator (no host read): each group runs its own elite on its own rows, one batched matmul
+            # over G gathered weight sets.
             h = x.view(G, per, -1)  # (G, per, D)
             for weight, bias in layers[:-1]:
                 h = F.silu(th.baddbmm(bias[pick], h, weight[pick]))
             head = th.baddbmm(layers[-1][1][pick], h, layers[-1][0][pick]).reshape(M, -1)  # (M, 2 O)
         else:
-            # Many groups: every elite on every row (K times the work), then each row keeps its own elite's output.
+            # Many groups on an accelerator: every elite on every row (K times the work), then each row keeps its own
+            # elite's output.
             h = x.unsqueeze(0).expand(K, M, -1)  # (K, M, D)
             for weight, bias in layers[:-1]:
                 h = F.silu(th.baddbmm(bias, h, weight))
@@ -203,6 +210,14 @@ class ProbabilisticEnsemble(nn.Module):
         z = noise[:, 1:] if per == 1 else noise[:, 1:].unsqueeze(1).expand(G, per, -1).reshape(M, -1)  # (M, O)
         out = mean + (0.5 * self._bound_logvar(logvar)).exp() * out_std * z  # (M, O)
         return out[:, : self.obs_dim], out[:, self.obs_dim]
+
+
+def _elite_head(layers: list[tuple[th.Tensor, th.Tensor]], x: th.Tensor) -> th.Tensor:
+    """One elite's MLP on rows ``x`` (R, D) from its per-layer (in, out) weights and (1, out) biases: (R, 2 O)."""
+    h = x
+    for weight, bias in layers[:-1]:
+        h = F.silu(th.addmm(bias, h, weight))
+    return th.addmm(layers[-1][1], h, layers[-1][0])
 
 
 def host_reads_free(device: th.device) -> bool:
@@ -298,6 +313,7 @@ class EnsembleDynamics(OnboardModel):
         self.obs_normalization: tuple[th.Tensor, th.Tensor] | None = None
 
     saved_state = ("ensemble", "optimizer")
+    shape_kwargs = ("n_members", "n_elites", "hidden_size", "n_layers")
 
     def set_obs_normalization(self, stats: tuple[th.Tensor, th.Tensor] | None) -> None:
         self.obs_normalization = stats

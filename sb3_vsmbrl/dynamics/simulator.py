@@ -377,7 +377,11 @@ class SimulatorModel(OnboardModel):
                 f"{registered_env_ids()} (use dynamics='ensemble' for other envs)"
             )
         kwargs = dict(dynamics_kwargs or {})
-        check_kwargs(cls, kwargs, fixed=("env_id", "action_space", "device"))
+        hint = (
+            ". The learned ensemble's settings do not apply: with dynamics='simulator' pass dynamics_kwargs=dict() (in "
+            'the RL Zoo, whose vsmbrl.yml sets the ensemble\'s: -params dynamics:"\'simulator\'" dynamics_kwargs:"dict()")'
+        )
+        check_kwargs(cls, kwargs, fixed=("env_id", "action_space", "device"), hint=hint)
         env_mode = _sparse_mode_of(env)
         if env_mode == "cumulative":
             raise ValueError(
