@@ -193,7 +193,10 @@ def main(argv: list[str] | None = None) -> None:
     """
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["hyperparams"] and len(argv) == 2:
-        print(hyperparams_path(argv[1]))
+        try:
+            print(hyperparams_path(argv[1]))
+        except FileNotFoundError as error:
+            raise SystemExit(f"{error}\n{USAGE}") from None
     elif argv[:1] and argv[0] in SCRIPTS:
         sys.argv[0] = f"{sys.argv[0]} {argv[0]}"  # the zoo's usage line then names the command
         run_script(argv[0], argv[1:])

@@ -76,7 +76,8 @@ def test_nan_from_the_model_never_reaches_buffers_or_env(tiny, every):
 
 
 def test_dynamics_kwargs_of_the_wrong_model_are_named():
-    with pytest.raises(ValueError, match=r"dynamics_kwargs: \['n_members'\].*SimulatorModel"):
+    zoo_hint = r"dynamics_kwargs=dict\(\).*-params dynamics:\"'simulator'\" dynamics_kwargs:\"dict\(\)\""
+    with pytest.raises(ValueError, match=r"dynamics_kwargs: \['n_members'\].*SimulatorModel.*" + zoo_hint):
         VSMBRL("MlpPolicy", "InvertedPendulum-v5", dynamics="simulator", dynamics_kwargs=dict(n_members=7))
     with pytest.raises(ValueError, match=r"dynamics_kwargs: \['hidden'\].*hidden_size"):
         VSMBRL("MlpPolicy", "InvertedPendulum-v5", dynamics_kwargs=dict(hidden=64))
@@ -91,6 +92,9 @@ def test_dynamics_kwargs_of_the_wrong_model_are_named():
         (dict(imagined_buffer_size=100, batch_size=256), "imagined_batch_size"),
         (dict(imagined_warmup=-1), "imagined_warmup"),
         (dict(common_noise="yes"), "common_noise"),
+        (dict(planning="no"), "planning"),
+        (dict(dynamics_kwargs="dict(n_members=5)"), "dynamics_kwargs must be a dict"),
+        (dict(env_id=123), "env_id"),
         (dict(consensus_draws=-1), "consensus_draws"),
         (dict(consensus_draws=2.0), "consensus_draws"),
         (dict(critic_margin=-0.5), "critic_margin"),
@@ -137,6 +141,38 @@ def test_a_scoring_whose_output_depends_on_the_horizon_is_refused():
 def test_load_checks_what_the_constructor_checks(tiny, tmp_path, overrides, name):
     VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, **tiny).save(tmp_path / "m")
     with pytest.raises(ValueError, match=name):
+        VSMBRL.load(tmp_path / "m", **overrides)
+
+
+def test_planner_options_without_planning_are_named_as_ignored():
+    with pytest.warns(UserWarning, match=r"planning=False: eval_n_trajectories=16, imagined_horizon=8 ignored"):
+        VSMBRL("MlpPolicy", "Pendulum-v1", planning=False, eval_n_trajectories=16, imagined_horizon=8)
+
+
+def test_predict_refuses_an_empty_batch_and_reads_deterministic_as_sb3_does(tiny):
+    model = VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, **tiny).learn(150)
+    assert model.dynamics_model.ready()  # the planner's path
+    with pytest.raises(ValueError, match=r"observation: empty \(shape \(0, 3\)\)"):
+        model.predict(np.zeros((0, 3), dtype=np.float32))
+    obs = np.array([0.1, 0.9, -0.4], dtype=np.float32)
+    action = model.predict(obs, deterministic=None)[0]  # None is False for SB3: a sampled action
+    assert action.shape == (1,) and np.isfinite(action).all()
+    assert np.array_equal(model.predict(obs, deterministic=1)[0], model.predict(obs, deterministic=True)[0])
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (dict(eval_n_trajectory=16), r"eval_n_trajectory: not a setting of VSMBRL \(did you mean 'eval_n_trajectories'\?\)"),
+        (dict(foo=1), "foo: not a setting of VSMBRL"),
+        (dict(dynamics_kwargs="x"), "dynamics_kwargs must be a dict"),
+        (dict(dynamics_kwargs=dict(hidden_size=64)), r"dynamics_kwargs: \{'hidden_size': 64\} would change the shapes"),
+        (dict(dynamics_kwargs=dict(n_members=5)), r"\{'n_members': 5\}.*saved \{'n_members': 3\}"),
+    ],
+)
+def test_load_names_a_keyword_it_cannot_apply(tiny, tmp_path, overrides, message):
+    VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, **tiny).save(tmp_path / "m")
+    with pytest.raises(ValueError, match=message):
         VSMBRL.load(tmp_path / "m", **overrides)
 
 

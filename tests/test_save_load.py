@@ -1,6 +1,7 @@
 import zipfile
 
 import numpy as np
+import pytest
 import torch as th
 from stable_baselines3.common.env_util import make_vec_env
 
@@ -45,3 +46,32 @@ def test_same_seed_same_actions(tiny):
     first, second = run(), run()
     for a, b in zip(first, second, strict=True):
         assert np.array_equal(a, b)
+
+
+def test_load_can_switch_the_onboard_model_or_planning_off(tiny, tmp_path):
+    """``load`` with ``dynamics`` or ``planning`` changed: the policy and critics come back exactly, the saved model's
+    settings and weights are left behind, and a new learned model is fitted by ``learn``."""
+    env_id = "InvertedPendulum-v5"
+    model = VSMBRL("MlpPolicy", env_id, seed=0, **tiny).learn(150)
+    model.save(tmp_path / "ensemble")
+    obs = np.stack([model.observation_space.sample() * 0.1 for _ in range(3)])
+    actor_alone = model.policy.predict(obs, deterministic=True)[0]
+
+    sac_like = VSMBRL.load(tmp_path / "ensemble", planning=False)
+    assert sac_like.dynamics_model is None and sac_like.dynamics_kwargs == {}
+    assert np.array_equal(sac_like.predict(obs, deterministic=True)[0], actor_alone)  # the actor alone
+    sac_like.save(tmp_path / "sac_like")
+
+    exact = VSMBRL.load(tmp_path / "ensemble", dynamics="simulator")
+    assert type(exact.dynamics_model).__name__ == "SimulatorModel" and exact.dynamics_kwargs == {}
+    for a, b in zip(model.critic.state_dict().values(), exact.critic.state_dict().values(), strict=True):
+        assert th.equal(a, b)
+    exact.save(tmp_path / "exact")
+
+    for path, overrides in ((tmp_path / "sac_like", dict(planning=True)), (tmp_path / "exact", dict(dynamics="ensemble"))):
+        with pytest.warns(UserWarning, match="new, unfitted ensemble"):
+            learned = VSMBRL.load(path, env=make_vec_env(env_id, n_envs=1, seed=1), **overrides)
+        assert not learned.dynamics_model.ready()
+        assert np.array_equal(learned.predict(obs, deterministic=True)[0], actor_alone)  # the policy acts meanwhile
+        learned.learn(120, reset_num_timesteps=False)
+        assert learned.dynamics_model.ready()

@@ -239,7 +239,7 @@ def test_command_lines(capsys: pytest.CaptureFixture[str]) -> None:
     assert capsys.readouterr().out == f"{hyperparams_path('sac')}\n"
     with pytest.raises(SystemExit, match=r"usage: python -m sb3_vsmbrl\.zoo"):
         zoo.main(["plots"])
-    with pytest.raises(FileNotFoundError, match="'ppo'"):
+    with pytest.raises(SystemExit, match=r"(?s)no hyperparameters for algo 'ppo'.*usage: python -m sb3_vsmbrl\.zoo"):
         zoo.main(["hyperparams", "ppo"])
 
 

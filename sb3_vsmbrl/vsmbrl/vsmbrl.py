@@ -3,6 +3,8 @@ by value summation (Raisi et al., "Value Summation: A Novel Scoring Function for
 
 from __future__ import annotations
 
+import difflib
+import inspect
 import time
 import warnings
 from typing import Any, ClassVar, TypeVar
@@ -14,6 +16,7 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.save_util import load_from_zip_file, recursive_getattr
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.vec_env import VecEnv
 from torch.nn import functional as F
@@ -21,7 +24,7 @@ from torch.nn import functional as F
 from sb3_vsmbrl.buffers import ImaginedReplayBuffer
 from sb3_vsmbrl.dynamics import DYNAMICS
 from sb3_vsmbrl.dynamics.base import OnboardModel, check_kwargs, is_int, resolved_kwargs
-from sb3_vsmbrl.dynamics.ensemble import host_reads_free
+from sb3_vsmbrl.dynamics.ensemble import EnsembleDynamics, host_reads_free
 from sb3_vsmbrl.dynamics.error import error_horizon, open_loop_error, recent_segments
 from sb3_vsmbrl.envs.termination import TerminationFn, get_termination_fn, nondefault_kwargs
 from sb3_vsmbrl.optim import fused_adam_supported
@@ -103,7 +106,20 @@ SETTINGS = (
     "eval_horizon",
     "imagined_horizon",
     "imagined_error_bound",
+    "dynamics_kwargs",
+    "env_id",
 )
+
+#: Planner settings and their defaults, which ``planning=False`` ignores (a warning says so when one is changed).
+PLANNER_OPTIONS = {
+    "dynamics": "ensemble",
+    "consensus_draws": 0,
+    "critic_margin": 0.0,
+    "eval_n_trajectories": None,
+    "eval_horizon": None,
+    "imagined_horizon": None,
+    "imagined_error_bound": None,
+}
 
 
 def check_settings(**settings: Any) -> None:
@@ -154,8 +170,13 @@ def check_settings(**settings: Any) -> None:
     margin = settings["critic_margin"]
     if isinstance(margin, bool) or not isinstance(margin, (int, float, np.integer, np.floating)) or not 0.0 <= margin < np.inf:
         raise ValueError(f"critic_margin must be a finite number >= 0, got {margin!r}")
-    if not isinstance(settings["common_noise"], bool):
-        raise ValueError(f"common_noise must be True or False, got {settings['common_noise']!r}")
+    for name in ("planning", "common_noise"):
+        if not isinstance(settings[name], (bool, np.bool_)):
+            raise ValueError(f"{name} must be True or False, got {settings[name]!r}")
+    if settings["dynamics_kwargs"] is not None and not isinstance(settings["dynamics_kwargs"], dict):
+        raise ValueError(f"dynamics_kwargs must be a dict or None, got {settings['dynamics_kwargs']!r}")
+    if settings["env_id"] is not None and not isinstance(settings["env_id"], str):
+        raise ValueError(f"env_id must be a registered env id (a str) or None, got {settings['env_id']!r}")
     if settings["planning"] and settings["use_sde"]:
         raise ValueError("use_sde=True is not supported with planning=True: the planner draws its own Gaussian noise")
     bound = settings["imagined_error_bound"]
@@ -318,6 +339,10 @@ class VSMBRL(SAC):
         # Every check runs before SAC builds anything, so bad input costs nothing.
         arguments = locals()
         check_settings(**{name: arguments[name] for name in SETTINGS})
+        if not planning:
+            ignored = [f"{name}={arguments[name]!r}" for name, value in PLANNER_OPTIONS.items() if arguments[name] != value]
+            if ignored:
+                warnings.warn(f"planning=False: {', '.join(ignored)} ignored (no model, no planner)", stacklevel=2)
         if isinstance(env, str):
             env_id = env_id or env
             env = maybe_make_env(env, verbose)
@@ -359,7 +384,7 @@ class VSMBRL(SAC):
         self.horizon = int(horizon)
         self.scoring = scoring
         self.dynamics = dynamics
-        self.planning = planning
+        self.planning = bool(planning)
         self.q_reduction = q_reduction
         self.model_learning_starts = model_learning_starts
         self.model_train_freq = model_train_freq
@@ -367,7 +392,7 @@ class VSMBRL(SAC):
         self.imagined_updates_per_step = imagined_updates_per_step
         self.imagined_batch_size = imagined_batch_size
         self.imagined_warmup = imagined_warmup
-        self.common_noise = common_noise
+        self.common_noise = bool(common_noise)
         self.consensus_draws = consensus_draws
         self.critic_margin = critic_margin
         self.eval_n_trajectories = eval_n_trajectories
@@ -444,8 +469,6 @@ class VSMBRL(SAC):
 
             # The exact simulator reads what it needs of the env itself (its id, wrappers, reward convention).
             return SimulatorModel.for_env(self.env, self.env_id, self.action_space, self.device, self.dynamics_kwargs)  # type: ignore[arg-type]
-        from sb3_vsmbrl.dynamics.ensemble import EnsembleDynamics
-
         obs_dim, action_dim = _flat_dim(self.observation_space), _flat_dim(self.action_space)
         fixed = ("obs_dim", "action_dim", "termination_fn", "device")
         check_kwargs(EnsembleDynamics, self.dynamics_kwargs, fixed=fixed)
@@ -606,8 +629,12 @@ class VSMBRL(SAC):
         :raises ValueError: when an observation is not finite, or the policy's own action is not (non-finite
             network weights): no non-finite action ever reaches the env
         """
-        if isinstance(observation, np.ndarray) and not np.isfinite(observation).all():
-            raise ValueError(f"observation: not finite ({np.count_nonzero(~np.isfinite(observation))} non-finite entries)")
+        if isinstance(observation, np.ndarray):
+            if observation.size == 0:
+                raise ValueError(f"observation: empty (shape {observation.shape}): give one observation or a batch of them")
+            if not np.isfinite(observation).all():
+                raise ValueError(f"observation: not finite ({np.count_nonzero(~np.isfinite(observation))} non-finite entries)")
+        deterministic = bool(deterministic)  # as SB3's own predict reads it (None is False)
         model = self.dynamics_model
         if model is None or not model.ready():
             if self._collecting and model is not None:
@@ -915,15 +942,74 @@ class VSMBRL(SAC):
         setting and keeps the saved ensemble's sizes (which its saved weights need).
         """
         saved = _check_is_vsmbrl_zip(path)
-        if isinstance(kwargs.get("dynamics_kwargs"), dict) and isinstance(saved.get("dynamics_kwargs"), dict):
+        planning, dynamics = saved.get("planning", True), saved.get("dynamics", "ensemble")
+        saved_model = _onboard_kind(planning, dynamics)
+        new_model = _onboard_kind(kwargs.get("planning", planning), kwargs.get("dynamics", dynamics))
+        if saved:
+            _check_load_overrides(cls, saved, kwargs, same_model=saved_model == new_model)
+        if saved and saved_model != new_model:
+            # Another on-board model (or none): the saved one's settings and state do not apply to it.
+            kwargs.setdefault("dynamics_kwargs", {})
+            if new_model == "ensemble":
+                warnings.warn(
+                    f"VSMBRL.load: a new, unfitted ensemble in place of the saved agent's {saved_model or 'no'} on-board "
+                    "model: predict acts with the SAC policy until learn() has fitted it",
+                    stacklevel=2,
+                )
+        elif isinstance(kwargs.get("dynamics_kwargs"), dict) and isinstance(saved.get("dynamics_kwargs"), dict):
             kwargs["dynamics_kwargs"] = {**saved["dynamics_kwargs"], **kwargs["dynamics_kwargs"]}
         return super().load(path, env=env, **kwargs)
+
+    def set_parameters(self, load_path_or_dict: Any, exact_match: bool = True, device: th.device | str = "auto") -> None:
+        """SB3's ``set_parameters``; the saved on-board model's state is skipped where this agent has another one (or
+        none: ``load`` with ``planning`` or ``dynamics`` changed), which then keeps its own."""
+        params = load_path_or_dict
+        if not isinstance(params, dict):
+            params = load_from_zip_file(params, device=device, load_data=False)[1]
+        prefix = "dynamics_model."
+        ours = {name for name in self._get_torch_save_params()[0] if name.startswith(prefix)}
+        if ours != {name for name in params if name.startswith(prefix)}:
+            params = {name: value for name, value in params.items() if not name.startswith(prefix)}
+            params.update({name: recursive_getattr(self, name).state_dict() for name in ours})
+        super().set_parameters(params, exact_match=exact_match, device=device)
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts, tensors = super()._get_torch_save_params()
         if self.dynamics_model is not None:
             state_dicts = [*state_dicts, *(f"dynamics_model.{name}" for name in self.dynamics_model.saved_state)]
         return state_dicts, tensors
+
+
+def _onboard_kind(planning: Any, dynamics: Any) -> str | None:
+    """The on-board model an agent with these settings has: its ``dynamics``, or None without planning."""
+    return str(dynamics) if planning else None
+
+
+def _check_load_overrides(cls: type, saved: dict[str, Any], overrides: dict[str, Any], same_model: bool) -> None:
+    """``load``'s keywords: each a constructor argument, one of SB3 ``load``'s own or a saved attribute, and no
+    ``dynamics_kwargs`` key that would change the shapes of the saved model's weights (``same_model``: the loaded
+    agent keeps the saved on-board model).
+
+    :raises ValueError: naming the keyword
+    """
+    known = set(inspect.signature(cls.__init__).parameters) | set(saved)  # type: ignore[misc]
+    known |= {"device", "custom_objects", "print_system_info", "force_reset"}
+    for name in overrides:
+        if name not in known:
+            close = difflib.get_close_matches(name, sorted(known), n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise ValueError(f"{name}: not a setting of {cls.__name__}{hint}")
+    new, old = overrides.get("dynamics_kwargs"), saved.get("dynamics_kwargs")
+    # (a dynamics_kwargs that is not a dict gets check_settings' error when the loaded agent is set up)
+    if not same_model or not isinstance(new, dict) or not isinstance(old, dict) or saved.get("dynamics") != "ensemble":
+        return
+    changed = {key: new[key] for key in EnsembleDynamics.shape_kwargs if key in new and key in old and new[key] != old[key]}
+    if changed:
+        raise ValueError(
+            f"dynamics_kwargs: {changed} would change the shapes of the saved ensemble's weights "
+            f"(saved {({key: old[key] for key in changed})}); {list(EnsembleDynamics.shape_kwargs)} keep their saved values "
+            "on load: train a new agent for other sizes"
+        )
 
 
 def _check_is_vsmbrl_zip(path: Any) -> dict[str, Any]:
