@@ -50,6 +50,8 @@ def test_smoke_preset_end_to_end_then_resume(tmp_path, capsys):
         done = json.loads((out / spec.relpath / "done.json").read_text())
         assert done["fingerprint"] == spec.fingerprint() and done["code"] == learn.code_fingerprint()
         assert done["source"] == learn.code_source()  # where the code came from: folder, commit, changes
+        # and the machine: another CPU model can part two runs of the same code and seed at the last digits
+        assert done["machine"] == learn.machine_description() and done["machine"]["torch_threads"] >= 1
         if spec.algo == "vsmbrl":
             assert done["plan_stats"]["calls"] > 0  # the planner really ran during training
         # Every episode, as SB3's EvalCallback stores them: one row per evaluation, the means are eval.csv's.

@@ -76,6 +76,7 @@ from sb3_vsmbrl.benchmark.storage import (
     describe_source,
     is_done,
     load_run,
+    machine_description,
     recorded_specs,
     source_label,
     write_run,
@@ -209,6 +210,7 @@ def run_job(spec: RunSpec, run_dir: str | None = None, threads: int = 1, checkpo
         "versions": {"sb3_vsmbrl": sb3_vsmbrl.__version__, "torch": th.__version__, "python": platform.python_version()},
         "code": code,
         "source": source,
+        "machine": machine_description(),
     }
     if spec.algo == "vsmbrl":
         done["plan_stats"] = dict(model.plan_stats)
@@ -331,6 +333,8 @@ def run_sweep(
     status: dict[str, list[RunSpec]] = {"skipped": [s for s in specs if s not in todo], "finished": [], "failed": []}
     report(f"{len(specs)} runs: {len(status['skipped'])} already finished, {len(todo)} to run -> {out}")
     report(describe_source(code_fingerprint(), code_source()))
+    machine = machine_description()
+    report(f"machine: {machine['cpu'] or 'CPU model unknown'} ({machine['torch_cpu_capability']} kernels)")
     if checkpoints and status["skipped"]:
         report(f"--checkpoints: the {len(status['skipped'])} finished runs are not run again, so they get no checkpoints")
     if not todo:

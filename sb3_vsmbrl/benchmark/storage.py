@@ -269,6 +269,36 @@ def code_source() -> dict[str, Any]:
     return git_state(Path(sb3_vsmbrl.__file__).resolve().parent)
 
 
+def machine_description() -> dict[str, Any]:
+    """What a run's floating-point results depend on besides the code: the CPU model, the instruction set torch's
+    kernels were built for on it (``torch.backends.cpu.get_cpu_capability``), torch's thread count and the versions
+    of the libraries that compute the env and the learning. Two machines with another CPU model can give runs of
+    the same code and seed that part at the last digits and then apart; ``done.json`` keeps this beside ``source``."""
+    import platform
+    from importlib import metadata
+
+    import torch as th
+
+    cpu = platform.processor() or ""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    versions: dict[str, str] = {}
+    for name in ("stable-baselines3", "gymnasium", "mujoco", "numpy"):
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    return {
+        "cpu": cpu,
+        "torch_cpu_capability": th.backends.cpu.get_cpu_capability(),
+        "torch_threads": th.get_num_threads(),
+        "libraries": versions,
+    }
+
+
 def source_label(source: Any) -> str:
     """A run's ``source`` (:func:`code_source`, as ``done.json`` records it) in words: ``commit X``, with ``+
     uncommitted changes`` where the package folder had some; "" where no commit is recorded (no git work tree, or
