@@ -60,4 +60,6 @@ def main(folders: str, budget: float, label: str = "") -> None:
 
 
 if __name__ == "__main__":
+    if len(sys.argv) not in (3, 4):
+        sys.exit("usage: python docs/benchmarks/summarise_learned.py FOLDER[,FOLDER...] BUDGET [LABEL]")
     main(sys.argv[1], float(sys.argv[2]), *sys.argv[3:4])

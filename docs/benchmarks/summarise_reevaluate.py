@@ -2,6 +2,9 @@
 
     python docs/benchmarks/summarise_reevaluate.py FOLDER[,FOLDER...] [LAST]
 
+A FOLDER is a sweep folder (``runs/ENV/METHOD/seedK/reevaluate.csv``) or a folder of copied files, as the records
+keep them: ``seedK.csv`` (env and method named by the folder) or ``ENV_seedK.csv``.
+
 For every (env, method) and every variant of ``python -m sb3_vsmbrl.benchmark reevaluate`` ("planner" as saved,
 "actor" alone, and the others): the mean return over the last LAST (default 3) re-evaluated checkpoints per seed,
 mean ± sample std over seeds; in how many seeds that mean is at least the actor's; and the share of deterministic
@@ -21,13 +24,26 @@ import numpy as np
 from sb3_vsmbrl.benchmark.report import normalized_auc
 
 
+def _reevaluations(root: str) -> list[tuple[str, str, str, str]]:
+    """(path, env, method, "seedK") of each re-evaluation under ``root``, in either layout."""
+    found = []
+    for path in sorted(glob.glob(os.path.join(root, "runs", "*", "*", "seed*", "reevaluate.csv"))):
+        env, method, seed = path.split(os.sep)[-4:-1]
+        found.append((path, env, method, seed))
+    label = os.path.basename(os.path.normpath(root))
+    for path in sorted(glob.glob(os.path.join(root, "*seed*.csv"))):
+        stem = os.path.basename(path)[: -len(".csv")]
+        env, _, seed = stem.rpartition("_")
+        found.append((path, env or label, label if env else "-", seed))
+    return found
+
+
 def main(folders: str, last: int = 3) -> None:
     # (env, method) -> variant -> seed -> (last-mean return, mean override share or None, AUC or None)
     cells: dict = defaultdict(lambda: defaultdict(dict))
     steps_seen: dict = defaultdict(set)
     for root in folders.split(","):
-        for path in sorted(glob.glob(os.path.join(root, "runs", "*", "*", "seed*", "reevaluate.csv"))):
-            env, method, seed = path.split(os.sep)[-4:-1]
+        for path, env, method, seed in _reevaluations(root):
             rows = list(csv.DictReader(open(path)))
             every = sorted({int(r["timesteps"]) for r in rows})
             steps = every[-last:]
@@ -70,4 +86,6 @@ def main(folders: str, last: int = 3) -> None:
 
 
 if __name__ == "__main__":
+    if len(sys.argv) not in (2, 3):
+        sys.exit("usage: python docs/benchmarks/summarise_reevaluate.py FOLDER[,FOLDER...] [LAST]")
     main(sys.argv[1], *(int(a) for a in sys.argv[2:3]))
