@@ -176,12 +176,12 @@ def shoot(
     eps = _draw(generator, obs, H, Bn, R, Nc, A)  # (H, B', R, N', A) noise of a_1..a_H
     model_noise = _draw(generator, obs, H + 1, Bn, R, Nc, D) if D > 0 else None  # (H+1, B', R, N', D)
     E = B * R  # pseudo-envs: (env, draw) pairs, each with its N candidates in contiguous rows
-    s0 = obs.repeat_interleave(R * N, dim=0)  # (M, S), rows (b*R + r)*N + n: env b, draw r, candidate n
+    s0 = obs.unsqueeze(1).expand(B, R * N, obs.shape[1]).reshape(E * N, -1)  # (M, S), rows (b*R + r)*N + n: env b,
+    # draw r, candidate n
     state = model.reset(s0)  # (M, Z)
     s = s0.to(th.float32)  # (M, S)
-    mean_row = th.zeros(E, N, 1, dtype=th.bool, device=obs.device)
-    mean_row[:, 0] = include_mean
-    mean_row = mean_row.reshape(E * N, 1)  # (M, 1)
+    # (M, 1) the rows of candidate 0, which take the policy's mean action (read with include_mean only)
+    mean_row = (th.arange(E * N, device=obs.device) % N == 0).unsqueeze(1) if include_mean else None
     # Each step's rows of noise, laid out once for the whole horizon (views of one tensor each).
     first = eps0.unsqueeze(0).expand(1, Bn, R, N, A)
     policy_noise = th.cat([first, eps.expand(H, Bn, R, N, A)]).expand(H + 1, B, R, N, A).reshape(H + 1, E * N, A).unbind(0)
@@ -202,7 +202,7 @@ def shoot(
         if mean_only:
             a = mean  # so the candidates differ by a_0 alone
         else:
-            a = th.where(mean_row, mean, sampled) if include_mean else sampled  # (M, A)
+            a = sampled if mean_row is None else th.where(mean_row, mean, sampled)  # (M, A)
         if policy_first is None:
             policy_first = a.reshape(B, R * N, -1)[:, 0]  # (B, A) the policy's own action at s_0
             policy_mean = mean.reshape(B, R * N, -1)[:, 0]  # (B, A)

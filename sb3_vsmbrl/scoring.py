@@ -9,6 +9,7 @@ A user callable with the same signature can be passed as ``VSMBRL(scoring=...)``
 
 from __future__ import annotations
 
+import functools
 import inspect
 from collections.abc import Callable
 
@@ -18,9 +19,18 @@ Scorer = Callable[[th.Tensor, th.Tensor, th.Tensor, float], th.Tensor]
 
 
 def _discounts(like: th.Tensor, gamma: float) -> th.Tensor:
-    """(H+1,) gamma^t, on the device and dtype of ``like``."""
-    steps = th.arange(like.shape[-1], device=like.device, dtype=like.dtype)
-    return th.pow(th.as_tensor(gamma, device=like.device, dtype=like.dtype), steps)
+    """(H+1,) gamma^t, on the device and dtype of ``like`` (made once per length, gamma, device and dtype: a plan
+    scores with the same ones every time)."""
+    return _discount_table(like.shape[-1], float(gamma), like.device, like.dtype)
+
+
+@functools.lru_cache(maxsize=64)
+def _discount_table(length: int, gamma: float, device: th.device, dtype: th.dtype) -> th.Tensor:
+    # An ordinary tensor even when first asked for inside inference mode, so that autograd may use it later; no
+    # caller writes to it.
+    with th.inference_mode(False):
+        steps = th.arange(length, device=device, dtype=dtype)
+        return th.pow(th.as_tensor(gamma, device=device, dtype=dtype), steps)
 
 
 def value_sum(rewards: th.Tensor, q_values: th.Tensor, alive: th.Tensor, gamma: float) -> th.Tensor:

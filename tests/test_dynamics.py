@@ -140,6 +140,26 @@ def test_ts1_uses_the_elites_exactly(groups, host_reads, monkeypatch):
             ens.out_mean.add_(1.0)
 
 
+def test_one_draw_picks_the_elite_the_tensor_formula_picks():
+    """With one draw for all rows the CPU picks the elite on the host: the same slot as the batched formula on each
+    side of every slot boundary, and at NaN (slot 0) and +-inf (the last and the first)."""
+    from statistics import NormalDist
+
+    th.manual_seed(2)
+    K = 5
+    ens = ProbabilisticEnsemble(3, 2, n_members=6, n_elites=K, hidden_size=8, n_layers=2)
+    ens.elites.copy_(th.tensor([5, 0, 3, 1, 4]))
+    obs, act = th.randn(4, 3), th.randn(4, 2)
+    edges = [NormalDist().inv_cdf(k / K) for k in range(1, K)]
+    for z in [*(e + d for e in edges for d in (-1e-3, 1e-3)), 0.0, -8.0, 8.0, float("nan"), float("inf"), -float("inf")]:
+        noise = th.zeros(1, 1 + 4)
+        noise[0, 0] = z
+        delta, reward = ens.sample(obs, act, noise)
+        expected = _replayed_sample(ens, obs, act, noise)
+        assert th.allclose(delta, expected[:, :3], atol=1e-5) and th.allclose(reward, expected[:, 3], atol=1e-5), z
+        assert int(ensemble_module._elite_picks(noise, K)[0]) == (0 if z != z else min(int(NormalDist().cdf(z) * K), K - 1))
+
+
 def test_many_groups_with_an_elite_no_row_picks():
     """On the CPU's per-elite path, an elite that no row draws is skipped and every row still gets its own."""
     th.manual_seed(1)

@@ -29,16 +29,18 @@ def test_fast_nets_equal_the_modules_through_training(policy_kwargs, tiny):
     model = VSMBRL("MlpPolicy", "Pendulum-v1", **{**tiny, "policy_kwargs": policy_kwargs}, seed=0)
     actor_fn, critics_fn = model._nets()
     assert isinstance(actor_fn, FastActor) and isinstance(critics_fn, FastCritics)
-    obs, actions = th.randn(6, 3), th.rand(6, 1) * 2 - 1
+    rows = (6, FastCritics.STACKED_ROWS + 1)  # the critics stacked, and one after the other
     for _ in range(2):
-        with th.inference_mode():
-            mean, log_std = actor_fn(obs)
-            q = critics_fn(obs, actions)
-            ref_actor, ref_critics = _modules(model)
-            ref_mean, ref_log_std = ref_actor(obs)
-            assert q.shape == (policy_kwargs.get("n_critics", 2), 6)
-            assert th.allclose(mean, ref_mean, atol=1e-6) and th.allclose(log_std, ref_log_std, atol=1e-6)
-            assert th.allclose(q, ref_critics(obs, actions), atol=1e-5)
+        for n in rows:
+            obs, actions = th.randn(n, 3), th.rand(n, 1) * 2 - 1
+            with th.inference_mode():
+                mean, log_std = actor_fn(obs)
+                q = critics_fn(obs, actions)
+                ref_actor, ref_critics = _modules(model)
+                ref_mean, ref_log_std = ref_actor(obs)
+                assert q.shape == (policy_kwargs.get("n_critics", 2), n)
+                assert th.allclose(mean, ref_mean, atol=1e-6) and th.allclose(log_std, ref_log_std, atol=1e-6)
+                assert th.allclose(q, ref_critics(obs, actions), atol=1e-5)
         # Training moves every weight in place: the stacked copies must follow.
         model.learn(80)
 

@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 import torch as th
 
+from sb3_vsmbrl import scoring
 from sb3_vsmbrl.scoring import SCORERS, get_scorer, reads_rewards, reward_sum, reward_value, value_sum
 
 
@@ -77,3 +78,17 @@ def test_only_value_sum_leaves_the_rewards_unread():
     assert not reads_rewards(value_sum)
     assert reads_rewards(reward_sum) and reads_rewards(reward_value)
     assert reads_rewards(lambda rewards, q_values, alive, gamma: q_values.sum(-1))  # a user callable: assume it does
+
+
+def test_discounts_made_in_inference_mode_serve_autograd_later():
+    """The scorers' gamma^t are made once and reused: made first inside inference mode (a plan), they must still
+    take part in a backward pass outside it, and give the closed form in every dtype."""
+    for dtype in (th.float32, th.float64):
+        with th.inference_mode():
+            value_sum(th.zeros(2, 7, dtype=dtype), th.zeros(2, 7, dtype=dtype), th.ones(2, 7, dtype=dtype), 0.37)
+        q = th.ones(2, 7, dtype=dtype, requires_grad=True)
+        value_sum(th.zeros(2, 7, dtype=dtype), q, th.ones(2, 7, dtype=dtype), 0.37).sum().backward()
+        assert q.grad is not None and q.grad.dtype == dtype
+        assert th.allclose(q.grad[0], 0.37 ** th.arange(7, dtype=dtype))
+        # not an inference tensor, which autograd could not save for a backward pass that multiplies by it directly
+        assert not scoring._discounts(q, 0.37).is_inference()

@@ -169,19 +169,21 @@ class ProbabilisticEnsemble(nn.Module):
         :return: state delta (M, S) and reward (M,), in raw units.
         """
         x = th.cat([obs, actions], dim=-1)  # (M, D)
-        M, K = x.shape[0], len(self.elites)
+        layers, per_elite, out_std = self._elite_layers()
+        M, K = x.shape[0], len(per_elite)
         if noise is None:
             noise = th.randn(M, 2 + self.obs_dim, device=x.device)
         G = noise.shape[0]
         per = M // G
-        pick = (0.5 * (1.0 + th.erf(noise[:, 0] / math.sqrt(2.0))) * K).long().clamp_(0, K - 1)  # (G,) elite slot
-        layers, per_elite, out_std = self._elite_layers()
         if host_reads_free(x.device):
             # On the CPU, where reading the picks costs nothing: each drawn elite runs its own layers, plain matmuls,
             # on its own rows only (measured 3-12x faster than gathering G weight sets, docs/benchmarks.md).
-            if G == 1:  # one draw for every row (common noise, one env)
-                head = _elite_head(per_elite[int(pick[0])], x)  # (M, 2 O)
+            if G == 1:  # one draw for every row (common noise, one env): the pick on the host, no tensor op
+                u = float(noise[0, 0])
+                k = min(int(0.5 * (1.0 + math.erf(u / math.sqrt(2.0))) * K), K - 1) if u == u else 0  # NaN: slot 0, as below
+                head = _elite_head(per_elite[k], x)  # (M, 2 O)
             else:
+                pick = _elite_picks(noise, K)  # (G,) elite slot
                 row_pick = pick.repeat_interleave(per)  # (M,) elite slot of each row
                 head = x.new_empty(M, 2 * (self.obs_dim + 1))  # (M, 2 O)
                 for k, elite in enumerate(per_elite):
@@ -189,6 +191,7 @@ class ProbabilisticEnsemble(nn.Module):
                     if idx.numel() > 0:
                         head.index_copy_(0, idx, _elite_head(elite, x.index_select(0, idx)))
         elif G <= self.GATHER_GROUPS:
+            pick = _elite_picks(noise, K)
             # On an accelerator (no host read): each group runs its own elite on its own rows, one batched matmul
             # over G gathered weight sets.
             h = x.view(G, per, -1)  # (G, per, D)
@@ -198,6 +201,7 @@ class ProbabilisticEnsemble(nn.Module):
         else:
             # Many groups on an accelerator: every elite on every row (K times the work), then each row keeps its own
             # elite's output.
+            pick = _elite_picks(noise, K)
             h = x.unsqueeze(0).expand(K, M, -1)  # (K, M, D)
             for weight, bias in layers[:-1]:
                 h = F.silu(th.baddbmm(bias, h, weight))
@@ -210,6 +214,11 @@ class ProbabilisticEnsemble(nn.Module):
         z = noise[:, 1:] if per == 1 else noise[:, 1:].unsqueeze(1).expand(G, per, -1).reshape(M, -1)  # (M, O)
         out = mean + (0.5 * self._bound_logvar(logvar)).exp() * out_std * z  # (M, O)
         return out[:, : self.obs_dim], out[:, self.obs_dim]
+
+
+def _elite_picks(noise: th.Tensor, n_elites: int) -> th.Tensor:
+    """(G, 1 + O) draws -> (G,) elite slots in [0, K): column 0's normal CDF, uniform on [0, 1), times K."""
+    return (0.5 * (1.0 + th.erf(noise[:, 0] / math.sqrt(2.0))) * n_elites).long().clamp_(0, n_elites - 1)
 
 
 def _elite_head(layers: list[tuple[th.Tensor, th.Tensor]], x: th.Tensor) -> th.Tensor:

@@ -7,6 +7,7 @@ from __future__ import annotations
 from collections import deque
 from typing import Any
 
+import numpy as np
 import torch as th
 
 from sb3_vsmbrl.planning import Plan, scorer_inputs
@@ -25,7 +26,8 @@ class PlanCounts:
     """The planner's counters (:data:`PLAN_STATS`, host ints), one plan at a time.
 
     ``calls`` and ``deterministic_plans`` are known on the host. The other three are sums over device tensors; with
-    ``lazy=False`` (the CPU, where reading is free) each plan's are read at once, otherwise they add up on the
+    ``lazy=False`` (the CPU, where reading is free: the plans' tensors must be there) each plan's are counted at once
+    on the host, otherwise they add up on the
     device and are read by :meth:`fold` (when the counters are read, at training's log dumps, at ``save``, and at
     least every ``fold_every`` plans), so a plan costs no read of the device besides its action.
     """
@@ -44,6 +46,15 @@ class PlanCounts:
             this plan's and those pending before it, 0 while they stay on the device
         """
         self.counts["calls"] += 1
+        if not self.lazy:  # the CPU: count on the host, where a small array costs less than tensor ops
+            if deterministic:
+                self.counts["deterministic_plans"] += int(plan.best.shape[0])
+                self.counts["mean_overridden"] += int(np.count_nonzero(plan.best.numpy()))
+            valid = plan.valid.numpy()
+            fallbacks = int(np.count_nonzero(plan.fallback.numpy()))
+            self.counts["invalid_candidates"] += valid.size - int(np.count_nonzero(valid))
+            self.counts["fallbacks"] += fallbacks
+            return fallbacks + self.fold()
         overridden = th.zeros((), dtype=th.long, device=plan.best.device)
         if deterministic:
             # How often the planner overrides the policy's own (mean) action, candidate 0 of a deterministic plan.

@@ -96,15 +96,25 @@ class FastActor:
         return [th.cat([self.mu.weight, self.log_std.weight]), th.cat([self.mu.bias, self.log_std.bias])]
 
     def __call__(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        h = obs if obs.dtype == th.float32 else obs.float()
-        for linear, act in self.layers:
-            h = F.linear(h, linear.weight, linear.bias)
-            h = act(h) if act is not None else h
+        return self.bound()(obs)
+
+    def bound(self) -> Callable[[th.Tensor], tuple[th.Tensor, th.Tensor]]:
+        """This forward pass on the weights as they are now, resolved once: for the calls of one plan, during which
+        no weight changes (the stacked heads' version check is then made once, not at every horizon step)."""
         # The parameters as the modules hold them now: ``load_state_dict(..., assign=True)`` replaces them.
         mu, sigma = self.mu, self.log_std
-        weight, bias = self.heads.get((mu.weight, mu.bias, sigma.weight, sigma.bias), self._stack_heads)
-        mean, log_std = F.linear(h, weight, bias).chunk(2, dim=-1)
-        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+        head_weight, head_bias = self.heads.get((mu.weight, mu.bias, sigma.weight, sigma.bias), self._stack_heads)
+        hidden = [(linear.weight, linear.bias, act) for linear, act in self.layers]
+
+        def forward(obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+            h = obs if obs.dtype == th.float32 else obs.float()
+            for weight, bias, act in hidden:
+                h = F.linear(h, weight, bias)
+                h = act(h) if act is not None else h
+            mean, log_std = F.linear(h, head_weight, head_bias).chunk(2, dim=-1)
+            return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+        return forward
 
 
 class FastCritics:
@@ -135,14 +145,46 @@ class FastCritics:
         return out
 
     def __call__(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
-        x = th.cat([obs if obs.dtype == th.float32 else obs.float(), actions], dim=1)  # (M, S + A)
-        h = x.expand(self.n_critics, *x.shape)  # (C, M, S + A)
+        return self.bound()(obs, actions)
+
+    #: Up to this many rows the C critics run stacked, one batched matmul per layer: fewer ops, where a plan of a few
+    #: candidates is dispatch-bound (20 rows at N = 4, H = 4: 1.3x faster than one critic after the other). Above it
+    #: each critic runs its own layers, plain matmuls, which the CPU's kernels run faster than the batched one on
+    #: many rows (1.6x at 1280 rows, N = 256; docs/benchmarks.md, the speed section).
+    STACKED_ROWS = 32
+
+    def bound(self) -> Callable[[th.Tensor, th.Tensor], th.Tensor]:
+        """This forward pass on the weights as they are now (:meth:`FastActor.bound`)."""
         # The parameters as the modules hold them now: ``load_state_dict(..., assign=True)`` replaces them.
-        stacked = self.stacked.get([p for lin in self.linears for p in (lin.weight, lin.bias)], self._stack)
-        for depth, act in enumerate(self.acts):
-            h = th.baddbmm(stacked[2 * depth + 1], h, stacked[2 * depth])
-            h = act(h) if act is not None else h
-        return h.squeeze(-1)  # (C, M)
+        params = [p for lin in self.linears for p in (lin.weight, lin.bias)]
+        stacked = self.stacked.get(params, self._stack)
+        layers = [(stacked[2 * depth], stacked[2 * depth + 1], act) for depth, act in enumerate(self.acts)]
+        depth = len(self.acts)
+        # critic c's layer d: its (out, in) weight and (out,) bias at params[2 * (c * depth + d)] and the next
+        per_critic = [
+            [(params[2 * (c * depth + d)], params[2 * (c * depth + d) + 1], act) for d, act in enumerate(self.acts)]
+            for c in range(self.n_critics)
+        ]
+        n_critics, stacked_rows = self.n_critics, self.STACKED_ROWS
+
+        def forward(obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+            x = th.cat([obs if obs.dtype == th.float32 else obs.float(), actions], dim=1)  # (M, S + A)
+            if x.shape[0] > stacked_rows:
+                out = []
+                for critic in per_critic:
+                    h = x
+                    for weight, bias, act in critic:
+                        h = F.linear(h, weight, bias)
+                        h = act(h) if act is not None else h
+                    out.append(h)  # (M, 1)
+                return th.cat(out, dim=1).t()  # (C, M)
+            h = x.expand(n_critics, *x.shape)  # (C, M, S + A)
+            for weight, bias, act in layers:
+                h = th.baddbmm(bias, h, weight)
+                h = act(h) if act is not None else h
+            return h.squeeze(-1)  # (C, M)
+
+        return forward
 
 
 class CriticRegression:
@@ -224,6 +266,14 @@ class PlannerNets:
                 critics_fn = lambda obs, actions: th.cat(critic(obs, actions), dim=1).t()  # noqa: E731
             self._owners, self._fns = owners, (actor_fn, critics_fn)
         return self._fns
+
+    def bound(self, actor: Actor, critic: ContinuousCritic) -> tuple[Any, Any]:
+        """:meth:`get`'s passes with the fast ones' weights resolved now (:meth:`FastActor.bound`): for one plan."""
+        actor_fn, critics_fn = self.get(actor, critic)
+        return (
+            actor_fn.bound() if isinstance(actor_fn, FastActor) else actor_fn,
+            critics_fn.bound() if isinstance(critics_fn, FastCritics) else critics_fn,
+        )
 
     def close(self) -> None:
         """Stop the fast passes' optimizer hooks (the networks are being replaced)."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import difflib
 import inspect
+import math
 import time
 import warnings
 from typing import Any, ClassVar, TypeVar
@@ -67,7 +68,7 @@ def _finite_actions(actions: np.ndarray) -> np.ndarray:
 
 def _flat_dim(space: spaces.Space) -> int:
     assert space.shape is not None
-    return int(np.prod(space.shape))
+    return math.prod(space.shape)
 
 
 def _check_spaces(observation_space: spaces.Space, action_space: spaces.Space) -> None:
@@ -510,7 +511,7 @@ class VSMBRL(SAC):
         ``value_fn``: (M, S), (M, A) -> (M,) the twin critics reduced by ``q_reduction``;
         ``spread_fn``: (M, S), (M, A) -> (M,) their range, max - min (``critic_margin``'s unit).
         """
-        actor_fn, critics_fn = self._nets()
+        actor_fn, critics_fn = self._fast_nets.bound(self.actor, self.critic)
         use_min = self.q_reduction == "min"
 
         def policy_fn(obs: th.Tensor, noise: th.Tensor | None) -> tuple[th.Tensor, th.Tensor]:
