@@ -523,6 +523,27 @@ def test_a_corrupt_run_is_unfinished_listed_as_todo_skipped_and_redone(tmp_path,
     assert ran == [spec]
 
 
+def test_records_copied_without_their_runs_folder_stop_the_sweep_before_it_reruns_them(tmp_path, monkeypatch):
+    """Finished runs copied into ``OUT/ENV/...`` rather than ``OUT/runs/ENV/...`` would all run again: the sweep says
+    where they belong instead, runs nothing, and once they are moved it skips them."""
+    out = tmp_path / "sweep"
+    specs = [make_spec(SMOKE, SMOKE.envs[0], "sac", seed) for seed in (0, 1)]
+    for spec in specs:
+        _finished_run(tmp_path / "records", spec)
+    shutil.copytree(tmp_path / "records" / "runs", out)  # one level too high
+    ran = []
+    monkeypatch.setattr(learn, "run_job", lambda s, run_dir, threads, checkpoints: ran.append(s) or {})
+    monkeypatch.setattr(learn, "_finish", lambda *args: None)
+    argv = ["--preset", "smoke", "--methods", "sac", "--seeds", "0,1", "--envs", SMOKE.envs[0].env_id, "--out", str(out)]
+    with pytest.raises(SystemExit, match=r"2 finished runs of this sweep lie in .*mv "):
+        learn.main([*argv, "--no-aggregate"])
+    assert ran == [] and learn.misplaced_runs(out, specs) == specs
+    (out / "runs").mkdir()
+    shutil.move(out / SMOKE.envs[0].env_id, out / "runs")
+    assert learn.misplaced_runs(out, specs) == []
+    assert learn.main([*argv, "--no-aggregate"]) == 0 and ran == []  # both skipped as finished
+
+
 def test_the_paper_table_ships_with_the_package_and_fills_the_paper_columns(tmp_path, capsys):
     paper = report.load_paper_results(report.PAPER_TABLE)
     assert paper.model == "simulator" and paper.source.startswith("Raisi et al., arXiv 2209.08169, Table I")

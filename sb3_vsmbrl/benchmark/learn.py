@@ -541,6 +541,12 @@ def _warnings_to_stderr() -> Iterator[None]:
                 print(f"warning: {warning.message}", file=sys.stderr)
 
 
+def misplaced_runs(out: Path, specs: list[RunSpec]) -> list[RunSpec]:
+    """The specs with no finished run where a sweep looks (``out/runs/ENV/METHOD/seedK``) but one a level up, in
+    ``out/ENV/METHOD/seedK``: records copied into a new ``--out`` without its ``runs`` folder."""
+    return [s for s in specs if not is_done(out / s.relpath, s) and is_done(out / s.relpath.relative_to("runs"), s)]
+
+
 def _recorded(
     out: Path, preset: Preset, args: argparse.Namespace, methods: list[str], seeds: list[int] | None
 ) -> list[RunSpec]:
@@ -614,6 +620,13 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     status: dict[str, list[RunSpec]] = {"failed": []}
     if not args.aggregate_only:
+        misplaced = misplaced_runs(out, specs)
+        if misplaced:
+            raise SystemExit(
+                f"learn: --out {out}: {len(misplaced)} finished runs of this sweep lie in {out}/ENV/METHOD/seedK, but a "
+                f"sweep keeps its runs in {out / 'runs'}/ENV/METHOD/seedK and would run them all again: move them there "
+                f"(e.g. mkdir {out / 'runs'} && mv {out / misplaced[0].env_id} {out / 'runs'}/), then start it again"
+            )
         command = " ".join(["python -m sb3_vsmbrl.benchmark learn", *(sys.argv[1:] if argv is None else argv)])
         out.mkdir(parents=True, exist_ok=True)
         _record_command(out / "sweep.json", command, preset.name, len(specs))
