@@ -179,9 +179,7 @@ class ProbabilisticEnsemble(nn.Module):
             # On the CPU, where reading the picks costs nothing: each drawn elite runs its own layers, plain matmuls,
             # on its own rows only (measured 3-12x faster than gathering G weight sets, docs/benchmarks.md).
             if G == 1:  # one draw for every row (common noise, one env): the pick on the host, no tensor op
-                u = float(noise[0, 0])
-                k = min(int(0.5 * (1.0 + math.erf(u / math.sqrt(2.0))) * K), K - 1) if u == u else 0  # NaN: slot 0, as below
-                head = _elite_head(per_elite[k], x)  # (M, 2 O)
+                head = _elite_head(per_elite[_elite_pick_on_host(float(noise[0, 0]), K)], x)  # (M, 2 O)
             else:
                 pick = _elite_picks(noise, K)  # (G,) elite slot
                 row_pick = pick.repeat_interleave(per)  # (M,) elite slot of each row
@@ -217,8 +215,15 @@ class ProbabilisticEnsemble(nn.Module):
 
 
 def _elite_picks(noise: th.Tensor, n_elites: int) -> th.Tensor:
-    """(G, 1 + O) draws -> (G,) elite slots in [0, K): column 0's normal CDF, uniform on [0, 1), times K."""
+    """(G, 1 + O) draws -> (G,) elite slots in [0, K): column 0's normal CDF, uniform on [0, 1), times K (NaN: 0)."""
     return (0.5 * (1.0 + th.erf(noise[:, 0] / math.sqrt(2.0))) * n_elites).long().clamp_(0, n_elites - 1)
+
+
+def _elite_pick_on_host(u: float, n_elites: int) -> int:
+    """:func:`_elite_picks` for one draw's column-0 value ``u``, in Python: no tensor op."""
+    if u != u:  # NaN, as the tensor formula's clamp leaves it
+        return 0
+    return min(int(0.5 * (1.0 + math.erf(u / math.sqrt(2.0))) * n_elites), n_elites - 1)
 
 
 def _elite_head(layers: list[tuple[th.Tensor, th.Tensor]], x: th.Tensor) -> th.Tensor:

@@ -46,19 +46,19 @@ class PlanCounts:
             this plan's and those pending before it, 0 while they stay on the device
         """
         self.counts["calls"] += 1
+        if deterministic:
+            self.counts["deterministic_plans"] += int(plan.best.shape[0])
         if not self.lazy:  # the CPU: count on the host, where a small array costs less than tensor ops
             if deterministic:
-                self.counts["deterministic_plans"] += int(plan.best.shape[0])
                 self.counts["mean_overridden"] += int(np.count_nonzero(plan.best.numpy()))
             valid = plan.valid.numpy()
             fallbacks = int(np.count_nonzero(plan.fallback.numpy()))
             self.counts["invalid_candidates"] += valid.size - int(np.count_nonzero(valid))
             self.counts["fallbacks"] += fallbacks
-            return fallbacks + self.fold()
+            return fallbacks  # (nothing is ever pending when not lazy)
         overridden = th.zeros((), dtype=th.long, device=plan.best.device)
         if deterministic:
             # How often the planner overrides the policy's own (mean) action, candidate 0 of a deterministic plan.
-            self.counts["deterministic_plans"] += int(plan.best.shape[0])
             overridden = (plan.best != 0).sum()
         counts = th.stack([(~plan.valid).sum(), plan.fallback.sum(), overridden])  # (3,)
         self._pending = counts if self._pending is None else self._pending + counts

@@ -148,24 +148,20 @@ class FastCritics:
         return self.bound()(obs, actions)
 
     #: Up to this many rows the C critics run stacked, one batched matmul per layer: fewer ops, where a plan of a few
-    #: candidates is dispatch-bound (20 rows at N = 4, H = 4: 1.3x faster than one critic after the other). Above it
-    #: each critic runs its own layers, plain matmuls, which the CPU's kernels run faster than the batched one on
-    #: many rows (1.6x at 1280 rows, N = 256; docs/benchmarks.md, the speed section).
+    #: candidates is dispatch-bound (20 rows at N = 4, H = 4: 1.2-1.3x faster than one critic after the other).
+    #: Above it each critic runs its own layers, plain matmuls, which the CPU's kernels run faster than the batched
+    #: one on many rows (1.2-1.6x at 1280 rows, N = 256; docs/benchmarks.md, the predict latency section).
     STACKED_ROWS = 32
 
     def bound(self) -> Callable[[th.Tensor, th.Tensor], th.Tensor]:
-        """This forward pass on the weights as they are now (:meth:`FastActor.bound`)."""
+        """This forward pass on the weights as they are now (:meth:`FastActor.bound`). The stacked copy is fetched
+        (and rebuilt after a weight change) only when a call has few enough rows to use it."""
         # The parameters as the modules hold them now: ``load_state_dict(..., assign=True)`` replaces them.
         params = [p for lin in self.linears for p in (lin.weight, lin.bias)]
-        stacked = self.stacked.get(params, self._stack)
-        layers = [(stacked[2 * depth], stacked[2 * depth + 1], act) for depth, act in enumerate(self.acts)]
-        depth = len(self.acts)
-        # critic c's layer d: its (out, in) weight and (out,) bias at params[2 * (c * depth + d)] and the next
-        per_critic = [
-            [(params[2 * (c * depth + d)], params[2 * (c * depth + d) + 1], act) for d, act in enumerate(self.acts)]
-            for c in range(self.n_critics)
-        ]
-        n_critics, stacked_rows = self.n_critics, self.STACKED_ROWS
+        depth, n_critics, stacked_rows = len(self.acts), self.n_critics, self.STACKED_ROWS
+        linears = list(zip(params[::2], params[1::2], self.acts * n_critics, strict=True))  # critic-major, as linears
+        per_critic = [linears[c * depth : (c + 1) * depth] for c in range(n_critics)]
+        stacked: list[tuple[th.Tensor, th.Tensor, Any]] = []
 
         def forward(obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
             x = th.cat([obs if obs.dtype == th.float32 else obs.float(), actions], dim=1)  # (M, S + A)
@@ -178,8 +174,11 @@ class FastCritics:
                         h = act(h) if act is not None else h
                     out.append(h)  # (M, 1)
                 return th.cat(out, dim=1).t()  # (C, M)
+            if not stacked:
+                copies = self.stacked.get(params, self._stack)
+                stacked.extend((copies[2 * d], copies[2 * d + 1], act) for d, act in enumerate(self.acts))
             h = x.expand(n_critics, *x.shape)  # (C, M, S + A)
-            for weight, bias, act in layers:
+            for weight, bias, act in stacked:
                 h = th.baddbmm(bias, h, weight)
                 h = act(h) if act is not None else h
             return h.squeeze(-1)  # (C, M)
