@@ -144,9 +144,24 @@ def test_load_checks_what_the_constructor_checks(tiny, tmp_path, overrides, name
         VSMBRL.load(tmp_path / "m", **overrides)
 
 
+def test_an_env_id_nothing_knows_is_an_error_with_the_closest_id():
+    with pytest.raises(ValueError, match=r"env_id='InvertedPendulum-v55' is not a registered env id \(did you mean 'InvertedPendulum-v5'\?\)"):
+        VSMBRL("MlpPolicy", "InvertedPendulum-v5", env_id="InvertedPendulum-v55")
+    VSMBRL("MlpPolicy", "InvertedPendulum-v5", env_id="InvertedPendulum-v5", policy_kwargs=dict(net_arch=[8]))
+
+
 def test_planner_options_without_planning_are_named_as_ignored():
     with pytest.warns(UserWarning, match=r"planning=False: eval_n_trajectories=16, imagined_horizon=8 ignored"):
         VSMBRL("MlpPolicy", "Pendulum-v1", planning=False, eval_n_trajectories=16, imagined_horizon=8)
+    with pytest.warns(UserWarning, match=r"planning=False: n_trajectories=8, horizon=8, scoring='reward_sum' ignored"):
+        VSMBRL("MlpPolicy", "Pendulum-v1", planning=False, horizon=8, scoring="reward_sum", n_trajectories=8)
+    with pytest.warns(UserWarning, match=r"planning=False: model_train_freq=100, dynamics_kwargs=\{'n_members': 3\} ignored"):
+        VSMBRL("MlpPolicy", "Pendulum-v1", planning=False, model_train_freq=100, dynamics_kwargs=dict(n_members=3))
+    import warnings
+
+    with warnings.catch_warnings():  # the defaults written out, and SAC's own settings, are not ignored ones
+        warnings.simplefilter("error")
+        VSMBRL("MlpPolicy", "Pendulum-v1", planning=False, horizon=4, n_trajectories=4, gamma=0.98, batch_size=64)
 
 
 def test_predict_refuses_an_empty_batch_and_reads_deterministic_as_sb3_does(tiny):

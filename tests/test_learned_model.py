@@ -34,6 +34,27 @@ def test_termination_reads_raw_observations_under_vecnormalize(tiny):
     assert rate < 0.5
 
 
+def test_an_agent_loaded_without_its_vecnormalize_env_plans_as_with_it(tiny, tmp_path):
+    """rl_zoo3.enjoy loads the zip without an env and feeds it normalised observations: the termination functions
+    must still un-normalise them with the training env's statistics, which the zip keeps."""
+    env = VecNormalize(make_vec_env("InvertedPendulum-v5", n_envs=1, seed=0), norm_reward=False)
+    model = VSMBRL("MlpPolicy", env, seed=0, **tiny).learn(200)
+    model.save(tmp_path / "agent.zip")
+    env.training = False
+    with_env = VSMBRL.load(tmp_path / "agent.zip", env=env)
+    alone = VSMBRL.load(tmp_path / "agent.zip")
+    obs = env.normalize_obs(np.random.default_rng(0).normal(0.0, 0.05, size=(16, 4)).astype(np.float32))
+    np.testing.assert_array_equal(alone.predict(obs, deterministic=True)[0], with_env.predict(obs, deterministic=True)[0])
+    for loaded in (alone, with_env):
+        mean, std = loaded.dynamics_model.obs_normalization
+        np.testing.assert_allclose(mean.numpy(), env.obs_rms.mean, rtol=1e-5)
+        np.testing.assert_allclose(std.numpy(), np.sqrt(env.obs_rms.var + env.epsilon), rtol=1e-5)
+    # An env attached without VecNormalize means raw observations, whatever the zip holds.
+    raw = VSMBRL.load(tmp_path / "agent.zip", env=make_vec_env("InvertedPendulum-v5", n_envs=1, seed=0))
+    raw.predict(obs[:1], deterministic=True)
+    assert raw.dynamics_model.obs_normalization is None
+
+
 def test_optimize_memory_usage_gives_the_model_true_pairs(tiny):
     """With optimize_memory_usage, observations[t + 1] is the next episode's reset at every episode end: the model
     must train only on true (s, s') pairs, which are exactly those of a buffer that stores next observations."""

@@ -10,6 +10,7 @@ import time
 import warnings
 from typing import Any, ClassVar, TypeVar
 
+import gymnasium as gym
 import numpy as np
 import torch as th
 from gymnasium import spaces
@@ -27,7 +28,9 @@ from sb3_vsmbrl.dynamics import DYNAMICS
 from sb3_vsmbrl.dynamics.base import OnboardModel, check_kwargs, is_int, resolved_kwargs
 from sb3_vsmbrl.dynamics.ensemble import EnsembleDynamics, host_reads_free
 from sb3_vsmbrl.dynamics.error import error_horizon, open_loop_error, recent_segments
-from sb3_vsmbrl.envs.termination import TerminationFn, get_termination_fn, nondefault_kwargs
+from sb3_vsmbrl.envs import base_env_id
+from sb3_vsmbrl.envs.decoders import registered_env_ids
+from sb3_vsmbrl.envs.termination import TERMINATION_FNS, TerminationFn, get_termination_fn, nondefault_kwargs
 from sb3_vsmbrl.optim import fused_adam_supported
 from sb3_vsmbrl.planning import Plan, PolicyFn, ValueFn, shoot
 from sb3_vsmbrl.scoring import Scorer, get_scorer, reads_rewards
@@ -81,6 +84,21 @@ def _check_spaces(observation_space: spaces.Space, action_space: spaces.Space) -
         )
 
 
+def _check_env_id(env_id: str) -> None:
+    """An ``env_id`` given by hand names an env Gymnasium knows, or one with a registered termination function or
+    simulator decoder: a typo would otherwise leave the on-board model without its termination function, with a
+    warning only.
+
+    :raises ValueError: naming the argument, with the closest known id
+    """
+    known = set(gym.registry) | set(TERMINATION_FNS) | set(registered_env_ids())
+    if env_id in known or base_env_id(env_id) in known:
+        return
+    close = difflib.get_close_matches(env_id, sorted(known), n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    raise ValueError(f"env_id={env_id!r} is not a registered env id{hint}; leave it None to take the env's own id")
+
+
 #: VSMBRL's own constructor arguments that :func:`check_settings` checks (with SAC's ``gamma``, ``batch_size``,
 #: ``use_sde``); the constructor passes its arguments, ``_setup_model`` the attributes of the same names.
 SETTINGS = (
@@ -111,16 +129,9 @@ SETTINGS = (
     "env_id",
 )
 
-#: Planner settings and their defaults, which ``planning=False`` ignores (a warning says so when one is changed).
-PLANNER_OPTIONS = {
-    "dynamics": "ensemble",
-    "consensus_draws": 0,
-    "critic_margin": 0.0,
-    "eval_n_trajectories": None,
-    "eval_horizon": None,
-    "imagined_horizon": None,
-    "imagined_error_bound": None,
-}
+#: The settings only the planner and its on-board model read, which ``planning=False`` ignores (a warning names each
+#: one changed from its default).
+PLANNER_SETTINGS = tuple(name for name in SETTINGS if name not in ("gamma", "batch_size", "planning", "use_sde"))
 
 
 def check_settings(**settings: Any) -> None:
@@ -218,7 +229,8 @@ class VSMBRL(SAC):
     :param planning: False turns VSMBRL into plain SAC (no model, no planning, no imagined updates) for ablations
     :param q_reduction: how the twin critics make Q for scoring, "min" (SAC's target convention) or "mean"
     :param model_learning_starts: env steps of real data before the learned model is first trained; until then
-        ``predict`` acts with the SAC policy
+        ``predict`` acts with the SAC policy. The exact simulator plans from ``learning_starts`` on, yet its imagined
+        critic updates also wait for this step (its fit is a no-op) and ramp up over ``imagined_warmup`` from it
     :param model_train_freq: train the learned model every this many env steps
     :param imagined_buffer_size: capacity of D1; the default keeps about two model refit periods of imagined data
         (N(H+1) = 20 transitions per step, a refit every 250 steps), so the critic trains on the recent models only
@@ -340,8 +352,11 @@ class VSMBRL(SAC):
         # Every check runs before SAC builds anything, so bad input costs nothing.
         arguments = locals()
         check_settings(**{name: arguments[name] for name in SETTINGS})
+        if env_id is not None:
+            _check_env_id(env_id)
         if not planning:
-            ignored = [f"{name}={arguments[name]!r}" for name, value in PLANNER_OPTIONS.items() if arguments[name] != value]
+            defaults = inspect.signature(VSMBRL.__init__).parameters
+            ignored = [f"{name}={arguments[name]!r}" for name in PLANNER_SETTINGS if arguments[name] != defaults[name].default]
             if ignored:
                 warnings.warn(f"planning=False: {', '.join(ignored)} ignored (no model, no planner)", stacklevel=2)
         if isinstance(env, str):
@@ -435,6 +450,9 @@ class VSMBRL(SAC):
         self._first_model_fit: int | None = getattr(self, "_first_model_fit", None)
         #: the training rollouts' horizon that ``imagined_error_bound`` chose at the last refit (None: not yet)
         self._error_horizon: int | None = getattr(self, "_error_horizon", None)
+        #: the VecNormalize observation (mean, std), each (S,) float32, of the env the agent last planned or saved
+        #: with (None: raw observations); saved, so an agent loaded without an env plans as it did in training
+        self._obs_normalization: tuple[np.ndarray, np.ndarray] | None = getattr(self, "_obs_normalization", None)
         #: (K,) the learned model's open-loop error after 1..K steps, measured before the last refit (None: not yet)
         self._open_loop_error: np.ndarray | None = None
         # Its own stream, so measuring draws nothing from the streams training uses.
@@ -588,18 +606,33 @@ class VSMBRL(SAC):
             return self.horizon
         return max(self.horizon, min(self._error_horizon, self.imagined_horizon))
 
+    def _normalization_stats(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The VecNormalize observation ``(mean, std)`` the agent's observations are in, or None for raw ones.
+
+        The attached env decides: its VecNormalize's current statistics, or None without one (or with ``norm_obs``
+        off). Without an env (an agent loaded for ``predict``, as ``rl_zoo3.enjoy`` loads it), the statistics of the
+        env it last planned or was saved with, which the zip keeps.
+        """
+        vec_normalize = self._vec_normalize_env
+        if vec_normalize is not None and vec_normalize.norm_obs:
+            rms = vec_normalize.obs_rms
+            assert not isinstance(rms, dict)  # flat Box observations only, checked at construction
+            mean = np.asarray(rms.mean, dtype=np.float32)
+            std = np.sqrt(rms.var + vec_normalize.epsilon).astype(np.float32)
+            self._obs_normalization = (mean, std)
+        elif self.env is not None:
+            self._obs_normalization = None
+        return self._obs_normalization
+
     def _sync_normalization(self) -> None:
-        """Hand the on-board model the VecNormalize statistics, so a learned model's termination functions read raw
-        observations."""
-        model, vec_normalize = self.dynamics_model, self._vec_normalize_env
+        """Hand the on-board model the VecNormalize statistics (:meth:`_normalization_stats`), so a learned model's
+        termination functions read raw observations."""
+        model, stats = self.dynamics_model, self._normalization_stats()
         assert model is not None
-        if vec_normalize is None or not vec_normalize.norm_obs:
+        if stats is None:
             model.set_obs_normalization(None)
             return
-        rms = vec_normalize.obs_rms
-        assert not isinstance(rms, dict)  # flat Box observations only, checked at construction
-        mean = th.as_tensor(rms.mean, dtype=th.float32, device=self.device)
-        std = th.as_tensor(np.sqrt(rms.var + vec_normalize.epsilon), dtype=th.float32, device=self.device)
+        mean, std = (th.as_tensor(x, device=self.device) for x in stats)
         model.set_obs_normalization((mean, std))
 
     def _announce(self, ready: bool) -> None:
@@ -927,6 +960,7 @@ class VSMBRL(SAC):
     def save(self, path: Any, exclude: Any = None, include: Any = None) -> None:
         # The training generator's state goes with the zip, so a resumed run draws what an uninterrupted one would.
         self._train_rng_state = self._train_generator.get_state()
+        self._normalization_stats()  # the env's statistics as they are now, for an agent loaded without an env
         self.__dict__["plan_stats"] = dict(self.plan_stats)  # saved under its own name, as a plain dict
         try:
             super().save(path, exclude=exclude, include=include)
