@@ -145,7 +145,8 @@ def test_load_checks_what_the_constructor_checks(tiny, tmp_path, overrides, name
 
 
 def test_an_env_id_nothing_knows_is_an_error_with_the_closest_id():
-    with pytest.raises(ValueError, match=r"env_id='InvertedPendulum-v55' is not a registered env id \(did you mean 'InvertedPendulum-v5'\?\)"):
+    message = r"env_id='InvertedPendulum-v55' is not a registered env id \(did you mean 'InvertedPendulum-v5'\?\)"
+    with pytest.raises(ValueError, match=message):
         VSMBRL("MlpPolicy", "InvertedPendulum-v5", env_id="InvertedPendulum-v55")
     VSMBRL("MlpPolicy", "InvertedPendulum-v5", env_id="InvertedPendulum-v5", policy_kwargs=dict(net_arch=[8]))
 
