@@ -174,7 +174,7 @@ def test_every_entry_makes_and_builds(algo: str, env_id: str) -> None:
     if "dynamics_kwargs" in entry:
         model_args = set(inspect.signature(EnsembleDynamics.__init__).parameters)
         assert set(entry["dynamics_kwargs"]) <= model_args
-    env = gym.make(env_id)
+    env = gym.make("Pendulum-v1" if env_id == "default" else env_id)  # the zoo's entry for every other id
     kwargs = {k: v for k, v in entry.items() if k not in ZOO_KEYS}
     # Small buffers: building the model is what is checked, not allocating a million transitions.
     kwargs["buffer_size"] = 1000
@@ -325,6 +325,16 @@ def test_eval_freq_on_the_dense_reward(tmp_path: Path, in_process: Callable[...,
     # Training episodes pay one step's reward; the evaluation sums all 50 (every step of Reacher costs > 0).
     train_returns = np.loadtxt(run_dir / "0.monitor.csv", delimiter=",", skiprows=2, usecols=0, ndmin=1)
     assert evaluations["results"].max() < train_returns.min() - 1.0
+
+
+def test_an_env_the_file_does_not_name_trains_on_the_default_entry(tmp_path: Path, in_process: Callable[..., str]) -> None:
+    """Any env with a flat Box observation: ``--algo vsmbrl`` takes the file's ``default`` entry (the paper's
+    settings, the learned ensemble) where the file has no entry of its own for the id."""
+    args = ["--algo", "vsmbrl", "--env", "MountainCarContinuous-v0", "-n", "150", "--seed", "0", "-params", *VSMBRL_TINY]
+    out = in_process(ZOO_TRAIN, *args, cwd=tmp_path)
+    assert "Using 'default' hyperparameters" in out
+    assert "planning with N=3, H=2" in out
+    assert (tmp_path / "logs/vsmbrl/MountainCarContinuous-v0_1/MountainCarContinuous-v0.zip").is_file()
 
 
 def test_optimize(tmp_path: Path, in_process: Callable[..., str], monkeypatch: pytest.MonkeyPatch) -> None:

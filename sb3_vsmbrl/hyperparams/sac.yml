@@ -54,3 +54,7 @@ Pendulum-v1:
 
 CassieWalk-v0:
   <<: *paper
+
+# Any other env id: the paper's SAC settings, the baseline of vsmbrl.yml's `default`.
+default:
+  <<: *paper

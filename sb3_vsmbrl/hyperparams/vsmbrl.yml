@@ -84,3 +84,9 @@ CassieWalk-v0:
   <<: *paper
   n_trajectories: 3
   horizon: 3
+
+# Any other env id (`rl_zoo3.train` reads `default` when the file has no entry for the id): the paper's settings
+# with the learned ensemble, which needs a flat Box observation. An env without a built-in termination function
+# warns, and its imagined rollouts never terminate; pass `termination_fn` in Python where the env can end.
+default:
+  <<: *paper
