@@ -524,8 +524,9 @@ def test_a_corrupt_run_is_unfinished_listed_as_todo_skipped_and_redone(tmp_path,
 
 
 def test_records_copied_without_their_runs_folder_stop_the_sweep_before_it_reruns_them(tmp_path, monkeypatch):
-    """Finished runs copied into ``OUT/ENV/...`` rather than ``OUT/runs/ENV/...`` would all run again: the sweep says
-    where they belong instead, runs nothing, and once they are moved it skips them."""
+    """Finished runs copied into ``OUT/ENV/...`` rather than ``OUT/runs/ENV/...`` would all run again: the sweep (and
+    ``--list``, ``--aggregate-only``) says where they belong instead, runs nothing, and once they are moved it skips
+    them."""
     out = tmp_path / "sweep"
     specs = [make_spec(SMOKE, SMOKE.envs[0], "sac", seed) for seed in (0, 1)]
     for spec in specs:
@@ -537,6 +538,9 @@ def test_records_copied_without_their_runs_folder_stop_the_sweep_before_it_rerun
     argv = ["--preset", "smoke", "--methods", "sac", "--seeds", "0,1", "--envs", SMOKE.envs[0].env_id, "--out", str(out)]
     with pytest.raises(SystemExit, match=r"2 finished runs of this sweep lie in .*mv "):
         learn.main([*argv, "--no-aggregate"])
+    for mode in ("--list", "--aggregate-only"):  # neither may call them todo or leave them out of the tables
+        with pytest.raises(SystemExit, match=r"2 finished runs of this sweep lie in .*mv "):
+            learn.main([*argv, mode])
     assert ran == [] and learn.misplaced_runs(out, specs) == specs
     (out / "runs").mkdir()
     shutil.move(out / SMOKE.envs[0].env_id, out / "runs")

@@ -608,6 +608,13 @@ def main(argv: list[str] | None = None) -> int:
             specs = plan_runs(preset, _split(args.envs), methods, seeds, args.n_timesteps, variants)
     except (KeyError, ValueError) as error:
         raise SystemExit(f"learn: {error}") from error
+    misplaced = misplaced_runs(out, specs)
+    if misplaced:  # a sweep would run them again, --list would call them todo, --aggregate-only leave them out
+        raise SystemExit(
+            f"learn: --out {out}: {len(misplaced)} finished runs of this sweep lie in {out}/ENV/METHOD/seedK, but a "
+            f"sweep keeps its runs in {out / 'runs'}/ENV/METHOD/seedK and reads none of them there: move them "
+            f"(e.g. mkdir {out / 'runs'} && mv {out / misplaced[0].env_id} {out / 'runs'}/), then start it again"
+        )
     if args.list:
         for spec in specs:
             state, why = "done", ""
@@ -620,13 +627,6 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     status: dict[str, list[RunSpec]] = {"failed": []}
     if not args.aggregate_only:
-        misplaced = misplaced_runs(out, specs)
-        if misplaced:
-            raise SystemExit(
-                f"learn: --out {out}: {len(misplaced)} finished runs of this sweep lie in {out}/ENV/METHOD/seedK, but a "
-                f"sweep keeps its runs in {out / 'runs'}/ENV/METHOD/seedK and would run them all again: move them there "
-                f"(e.g. mkdir {out / 'runs'} && mv {out / misplaced[0].env_id} {out / 'runs'}/), then start it again"
-            )
         command = " ".join(["python -m sb3_vsmbrl.benchmark learn", *(sys.argv[1:] if argv is None else argv)])
         out.mkdir(parents=True, exist_ok=True)
         _record_command(out / "sweep.json", command, preset.name, len(specs))
