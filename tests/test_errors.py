@@ -1,3 +1,5 @@
+import warnings
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -158,8 +160,6 @@ def test_planner_options_without_planning_are_named_as_ignored():
         VSMBRL("MlpPolicy", "Pendulum-v1", planning=False, horizon=8, scoring="reward_sum", n_trajectories=8)
     with pytest.warns(UserWarning, match=r"planning=False: model_train_freq=100, dynamics_kwargs=\{'n_members': 3\} ignored"):
         VSMBRL("MlpPolicy", "Pendulum-v1", planning=False, model_train_freq=100, dynamics_kwargs=dict(n_members=3))
-    import warnings
-
     with warnings.catch_warnings():  # the defaults written out, and SAC's own settings, are not ignored ones
         warnings.simplefilter("error")
         VSMBRL("MlpPolicy", "Pendulum-v1", planning=False, horizon=4, n_trajectories=4, gamma=0.98, batch_size=64)

@@ -28,7 +28,6 @@ from sb3_vsmbrl.dynamics import DYNAMICS
 from sb3_vsmbrl.dynamics.base import OnboardModel, check_kwargs, is_int, resolved_kwargs
 from sb3_vsmbrl.dynamics.ensemble import EnsembleDynamics, host_reads_free
 from sb3_vsmbrl.dynamics.error import error_horizon, open_loop_error, recent_segments
-from sb3_vsmbrl.envs import base_env_id
 from sb3_vsmbrl.envs.decoders import registered_env_ids
 from sb3_vsmbrl.envs.termination import TERMINATION_FNS, TerminationFn, get_termination_fn, nondefault_kwargs
 from sb3_vsmbrl.optim import fused_adam_supported
@@ -92,7 +91,7 @@ def _check_env_id(env_id: str) -> None:
     :raises ValueError: naming the argument, with the closest known id
     """
     known = set(gym.registry) | set(TERMINATION_FNS) | set(registered_env_ids())
-    if env_id in known or base_env_id(env_id) in known:
+    if env_id in known:  # (the sparse ids are registered with Gymnasium on import)
         return
     close = difflib.get_close_matches(env_id, sorted(known), n=1)
     hint = f" (did you mean {close[0]!r}?)" if close else ""
