@@ -1,4 +1,7 @@
-"""VSMBRL plans with SAC's own actor and critics, so its policy is SAC's ``MlpPolicy``.
+"""VSMBRL plans with SAC's own actor and critics, so its policy is SAC's ``MlpPolicy``, with one opt-in addition:
+``policy_kwargs=dict(critic_layer_norm=True)`` puts a LayerNorm after each hidden layer of the twin critics (and of
+their target copies), the usual remedy for critics trained many times per env step (VSMBRL's imagined updates make
+N + 1 critic updates per SAC update). Left False, the policy is SAC's to the bit.
 
 Only flat ``Box`` observations can be planned on (the on-board models step vectors), so SAC's ``CnnPolicy`` and
 ``MultiInputPolicy`` are not offered: flatten image or ``Dict`` observations with a wrapper.
@@ -7,15 +10,49 @@ Only flat ``Box`` observations can be planned on (the on-board models step vecto
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.policies import BasePolicy, ContinuousCritic
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import PyTorchObs
-from stable_baselines3.sac.policies import MlpPolicy, SACPolicy
+from stable_baselines3.sac.policies import SACPolicy
+from torch import nn
 
 __all__ = ["MlpPolicy", "PlannerPolicy", "SACPolicy"]
+
+
+class MlpPolicy(SACPolicy):
+    """SAC's ``MlpPolicy``, plus ``critic_layer_norm``.
+
+    :param critic_layer_norm: a LayerNorm (with its affine weights) between each hidden Linear layer of every
+        Q-net and its activation; False (the default) builds exactly SAC's networks, from the same random draws
+    """
+
+    def __init__(self, *args: Any, critic_layer_norm: bool = False, **kwargs: Any) -> None:
+        if not isinstance(critic_layer_norm, bool):
+            raise TypeError(f"critic_layer_norm must be a bool, got {critic_layer_norm!r}")
+        self.critic_layer_norm = critic_layer_norm
+        super().__init__(*args, **kwargs)
+
+    def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> ContinuousCritic:
+        critic = super().make_critic(features_extractor)
+        if self.critic_layer_norm:
+            for i, q_net in enumerate(critic.q_networks):
+                layers: list[nn.Module] = []
+                for module in q_net:
+                    layers.append(module)
+                    if isinstance(module, nn.Linear) and module is not q_net[-1]:
+                        layers.append(nn.LayerNorm(module.out_features))
+                new = nn.Sequential(*layers).to(self.device)
+                critic.q_networks[i] = new
+                critic.add_module(f"qf{i}", new)  # SB3 registers each Q-net under this name too
+        return critic
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        return {**super()._get_constructor_parameters(), "critic_layer_norm": self.critic_layer_norm}
 
 
 class PlannerPolicy(BasePolicy):
