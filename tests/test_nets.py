@@ -233,3 +233,42 @@ def test_critic_regression_refuses_what_autograd_would_treat_otherwise(tiny):
     frozen = model.critic.qf1[0].weight.requires_grad_(False).detach().clone()
     model.learn(200)  # the imagined updates fall back to autograd, which leaves the frozen layer as it was
     assert th.equal(model.critic.qf1[0].weight, frozen) and model.training_diagnostics()["imagined_critic_loss"] > 0
+
+
+def test_critic_layer_norm_normalises_every_hidden_layer_and_plans_on_the_modules(tiny, tmp_path):
+    kwargs = {**tiny, "policy_kwargs": dict(net_arch=[16, 8], critic_layer_norm=True)}
+    model = VSMBRL("MlpPolicy", "Pendulum-v1", **kwargs, seed=0)
+    for critic in (model.critic, model.critic_target):
+        for q_net in critic.q_networks:
+            kinds = [type(m) for m in q_net]
+            assert kinds == [nn.Linear, nn.LayerNorm, nn.ReLU, nn.Linear, nn.LayerNorm, nn.ReLU, nn.Linear]
+    assert model.critic.qf0 is model.critic.q_networks[0]  # registered: the optimizer and Polyak updates see it
+    norms = {id(p) for q in model.critic.q_networks for m in q if isinstance(m, nn.LayerNorm) for p in m.parameters()}
+    assert norms <= {id(p) for group in model.critic.optimizer.param_groups for p in group["params"]} and len(norms) == 8
+    # By hand: LayerNorm's initial affine weights are 1 and 0, so the first hidden layer is relu(standardised Wx + b).
+    x = th.randn(5, 4)
+    first = model.critic.qf0[0]
+    z = first(x)
+    ref = th.relu((z - z.mean(1, keepdim=True)) / th.sqrt(z.var(1, unbiased=False, keepdim=True) + 1e-5))
+    assert th.allclose(model.critic.qf0[:3](x), ref, atol=1e-6)
+    actor_fn, critics_fn = model._nets()
+    assert isinstance(actor_fn, FastActor) and not isinstance(critics_fn, FastCritics)
+    model.learn(200)  # past the model's first fit: plans and imagined updates run on the modules, through autograd
+    assert model.plan_stats["calls"] > 0 and model.training_diagnostics()["imagined_critic_loss"] > 0
+    model.save(tmp_path / "ln")
+    loaded = VSMBRL.load(tmp_path / "ln", device="cpu")
+    assert loaded.policy.critic_layer_norm is True
+    obs = th.randn(3, 3).numpy()
+    assert (loaded.predict(obs, deterministic=True)[0] == model.predict(obs, deterministic=True)[0]).all()
+
+
+def test_critic_layer_norm_off_builds_sacs_networks_from_the_same_draws(tiny):
+    from stable_baselines3 import SAC
+
+    sac = SAC("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(net_arch=[16, 8]), seed=3)
+    off = dict(net_arch=[16, 8], critic_layer_norm=False)
+    model = VSMBRL("MlpPolicy", "Pendulum-v1", **{**tiny, "policy_kwargs": off}, seed=3)
+    pairs = zip(sac.policy.state_dict().items(), model.policy.state_dict().items(), strict=True)
+    assert all(ka == kb and th.equal(a, b) for (ka, a), (kb, b) in pairs)
+    with pytest.raises(TypeError, match="critic_layer_norm"):
+        VSMBRL("MlpPolicy", "Pendulum-v1", **{**tiny, "policy_kwargs": dict(net_arch=[16], critic_layer_norm="yes")})
