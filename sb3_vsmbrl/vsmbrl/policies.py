@@ -41,6 +41,7 @@ class MlpPolicy(SACPolicy):
         critic = super().make_critic(features_extractor)
         if self.critic_layer_norm:
             for i, q_net in enumerate(critic.q_networks):
+                assert isinstance(q_net, nn.Sequential)  # SB3 builds each Q-net as one
                 layers: list[nn.Module] = []
                 for module in q_net:
                     layers.append(module)
