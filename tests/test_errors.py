@@ -93,6 +93,8 @@ def test_dynamics_kwargs_of_the_wrong_model_are_named():
         (dict(imagined_buffer_size=100, imagined_batch_size=256), "imagined_batch_size"),
         (dict(imagined_buffer_size=100, batch_size=256), "imagined_batch_size"),
         (dict(imagined_warmup=-1), "imagined_warmup"),
+        (dict(imagined_updates_until=-5), "imagined_updates_until"),
+        (dict(imagined_updates_until=2.5), "imagined_updates_until"),
         (dict(common_noise="yes"), "common_noise"),
         (dict(planning="no"), "planning"),
         (dict(dynamics_kwargs="dict(n_members=5)"), "dynamics_kwargs must be a dict"),

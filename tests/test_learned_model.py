@@ -167,6 +167,26 @@ def test_training_diagnostics_report_what_explains_a_run(tiny):
     assert d["deterministic_plans"] == 2 and 0 <= d["mean_overridden"] <= 2
 
 
+def test_imagined_updates_stop_at_imagined_updates_until_while_d1_fills_on(tiny, tmp_path):
+    model = VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, imagined_updates_until=150, **tiny)
+    calls = []
+    train_imagined = model._train_critic_imagined
+
+    def record(n_updates: int, batch_size: int) -> float | None:
+        calls.append((model.num_timesteps, n_updates, model.imagined_buffer.size()))
+        return train_imagined(n_updates, batch_size)
+
+    model._train_critic_imagined = record  # type: ignore[method-assign]
+    model.learn(200)
+    # One SAC gradient step per env step; from the first fit (step 96) N = 3 imagined updates each, none from 150 on.
+    assert [n for t, n, _ in calls if 96 <= t < 150] == [3] * (150 - 96)
+    assert [n for t, n, _ in calls if t >= 150] == [0] * (200 - 150 + 1)
+    sizes = [size for t, _, size in calls if t >= 150]
+    assert sizes[-1] > sizes[0]  # the planner still fills D1
+    model.save(tmp_path / "m.zip")
+    assert VSMBRL.load(tmp_path / "m.zip").imagined_updates_until == 150
+
+
 def test_a_plan_without_its_last_model_step_never_reaches_d1(tiny):
     """Outside a training rollout a value_sum plan leaves out the model step at t = H: its rollout says so, and D1
     refuses it rather than store the placeholder transition."""

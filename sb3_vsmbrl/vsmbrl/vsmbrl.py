@@ -114,6 +114,7 @@ SETTINGS = (
     "imagined_updates_per_step",
     "imagined_batch_size",
     "imagined_warmup",
+    "imagined_updates_until",
     "planning",
     "use_sde",
     "termination_fn",
@@ -157,6 +158,7 @@ def check_settings(**settings: Any) -> None:
         raise ValueError(f"imagined_batch_size must be an integer >= 1, got {batch!r}")
     for name, low in (
         ("imagined_updates_per_step", 0),
+        ("imagined_updates_until", 0),
         ("eval_n_trajectories", 1),
         ("eval_horizon", 0),
         ("imagined_horizon", settings["horizon"]),
@@ -238,6 +240,9 @@ class VSMBRL(SAC):
     :param imagined_warmup: env steps after the model's first fit over which the imagined updates per SAC update
         ramp up linearly from 0 to ``imagined_updates_per_step``, so the first, poor models teach the critic
         little; 0 starts them all at once (the paper). Defaults measured in docs/benchmarks.md
+    :param imagined_updates_until: env steps after which the imagined updates stop (the planner goes on planning
+        and D1 on filling); None (the default, the paper) makes them to the end. Opt-in: the imagined updates'
+        gain can come early in training and their cost late (docs/benchmarks.md, table P)
     :param common_noise: common random numbers: the N candidates of an env share the policy noise of a_1..a_H and
         the model's draws, so they differ by their first action (see :func:`sb3_vsmbrl.planning.shoot`); False
         draws independent noise for every candidate and step
@@ -330,6 +335,7 @@ class VSMBRL(SAC):
         imagined_updates_per_step: int | None = None,
         imagined_batch_size: int | None = None,
         imagined_warmup: int = 2_000,
+        imagined_updates_until: int | None = None,
         common_noise: bool = True,
         consensus_draws: int = 0,
         critic_margin: float = 0.0,
@@ -407,6 +413,7 @@ class VSMBRL(SAC):
         self.imagined_updates_per_step = imagined_updates_per_step
         self.imagined_batch_size = imagined_batch_size
         self.imagined_warmup = imagined_warmup
+        self.imagined_updates_until = imagined_updates_until
         self.common_noise = bool(common_noise)
         self.consensus_draws = consensus_draws
         self.critic_margin = critic_margin
@@ -861,7 +868,10 @@ class VSMBRL(SAC):
 
     def n_imagined_updates(self, gradient_steps: int) -> int:
         """Imagined critic updates for ``gradient_steps`` SAC updates: N each (paper §III-B), or
-        ``imagined_updates_per_step``, ramped up over ``imagined_warmup`` env steps after the model's first fit."""
+        ``imagined_updates_per_step``, ramped up over ``imagined_warmup`` env steps after the model's first fit;
+        none from ``imagined_updates_until`` env steps on."""
+        if self.imagined_updates_until is not None and self.num_timesteps >= self.imagined_updates_until:
+            return 0
         per_step = self.n_trajectories if self.imagined_updates_per_step is None else self.imagined_updates_per_step
         if self.imagined_warmup > 0:
             since = 0 if self._first_model_fit is None else max(self.num_timesteps - self._first_model_fit, 0)
