@@ -2,7 +2,7 @@
 
     python docs/benchmarks/critic_bias.py ENV EPISODES CHECKPOINT.zip [CHECKPOINT.zip ...]
 
-For each checkpoint (a VSMBRL or SAC zip, e.g. a run's ``checkpoints/*.zip`` from ``learn --checkpoints``), plays
+For each checkpoint (a VSMBRL zip, e.g. a run's ``checkpoints/*.zip`` from ``learn --checkpoints``), plays
 EPISODES episodes of ENV with the actor alone, sampling its actions as in training (start states from seeds
 10 000, 10 001, ...), and compares the critic's min over its twins, Q(s_t, a_t), at every visited state with what
 followed: the soft return r_t + sum_{k>=1} gamma^k (r_{t+k} - alpha log pi(a_{t+k} | s_{t+k})), which is what SAC's
