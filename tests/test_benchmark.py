@@ -5,6 +5,7 @@ import csv
 import importlib.util
 import json
 import math
+import multiprocessing
 import os
 import shutil
 import signal
@@ -125,6 +126,29 @@ def test_sweep_json_from_before_the_history_becomes_its_first_entry(tmp_path):
     assert sweep["command"].endswith("--seeds 2") and sweep["runs"] == 35
     assert [(h["command"][-9:], h["runs"]) for h in sweep["history"]] == [("reset cpu", 70), ("--seeds 2", 35)]
     assert "started_at" in sweep["history"][1]
+
+
+@pytest.mark.skipif(importlib.util.find_spec("fcntl") is None, reason="the lock needs fcntl")
+def test_sweep_json_keeps_every_command_of_sweeps_started_at_once(tmp_path):
+    # Sweeps started into one --out at the same moment: each read-modify-write holds the lock, so none is lost.
+    path = tmp_path / "sweep.json"
+    commands = [f"python -m sb3_vsmbrl.benchmark learn --preset cpu --seeds {k}" for k in range(40)]
+    ctx = multiprocessing.get_context("fork")
+    with ctx.Pool(4) as pool:
+        pool.starmap(learn._record_command, [(path, c, "cpu", 7) for c in commands])
+    sweep = json.loads(path.read_text())
+    assert sorted(h["command"] for h in sweep["history"]) == sorted(commands)
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_a_corrupt_sweep_json_is_kept_aside_not_dropped(tmp_path, capsys):
+    path = tmp_path / "sweep.json"
+    path.write_text('{"command": "python -m sb3_vsmbrl.benchmark learn --preset cpu", "history": [{"comm')
+    learn._record_command(path, "python -m sb3_vsmbrl.benchmark learn --preset cpu --seeds 2", "cpu", 35)
+    assert [h["command"][-9:] for h in json.loads(path.read_text())["history"]] == ["--seeds 2"]
+    (kept,) = tmp_path.glob("sweep.json.corrupt-*")
+    assert kept.read_text().endswith('[{"comm')
+    assert f"kept as {kept}" in capsys.readouterr().err
 
 
 def test_changed_settings_rerun_and_failures_are_recorded(tmp_path, monkeypatch):

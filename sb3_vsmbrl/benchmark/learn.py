@@ -79,6 +79,7 @@ from sb3_vsmbrl.benchmark.storage import (
     machine_description,
     recorded_specs,
     source_label,
+    write_json,
     write_run,
 )
 
@@ -116,6 +117,7 @@ __all__ = [
     "select_methods",
     "source_label",
     "split_variant",
+    "write_json",
     "write_run",
 ]
 
@@ -563,25 +565,50 @@ def _recorded(
     ]
 
 
+@contextmanager
+def _locked(path: Path) -> Iterator[None]:
+    """Hold an exclusive lock on ``path`` (created if missing) for the ``with`` block, where the platform has
+    ``fcntl``; two sweeps that start into one ``--out`` at once then update its ``sweep.json`` one after the other."""
+    try:
+        import fcntl
+    except ImportError:  # Windows: no advisory locks; the atomic rename below still keeps the file whole
+        yield
+        return
+    with open(path, "a") as file:
+        fcntl.flock(file.fileno(), fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(file.fileno(), fcntl.LOCK_UN)
+
+
 def _record_command(path: Path, command: str, preset: str, n_runs: int) -> None:
     """Write ``sweep.json``: this command (``command``, ``preset``, ``runs``) and, in ``history``, every command
     that ran into the folder, oldest first, so a later subset (``--envs``, ``--seeds``) does not hide the sweep it
-    adds to. A ``sweep.json`` written before the history existed becomes its first entry."""
+    adds to. A ``sweep.json`` written before the history existed becomes its first entry.
+
+    The read-modify-write holds a lock (``sweep.json.lock``) and the file is replaced whole, so two sweeps started
+    into one folder at once both land in the history. A ``sweep.json`` that is not JSON is not overwritten: it is
+    kept as ``sweep.json.corrupt-TIME`` (with a warning on stderr) and the history starts again from this command."""
     entry = {"command": command, "preset": preset, "runs": n_runs, "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
     history: list[dict[str, Any]] = []
-    if path.exists():
-        try:
-            old = json.loads(path.read_text())
-        except ValueError:
-            old = {}
-        if isinstance(old, dict):
-            earlier = old.get("history")
-            if isinstance(earlier, list):
-                history = [h for h in earlier if isinstance(h, dict)]
-            elif "command" in old:
-                history = [{k: old[k] for k in ("command", "preset", "runs") if k in old}]
-    record = {**{k: entry[k] for k in ("command", "preset", "runs")}, "history": [*history, entry]}
-    path.write_text(json.dumps(record, indent=2, sort_keys=True))
+    with _locked(path.with_name(path.name + ".lock")):
+        if path.exists():
+            try:
+                old = json.loads(path.read_text())
+            except ValueError as error:
+                kept = path.with_name(f"{path.name}.corrupt-{time.strftime('%Y%m%dT%H%M%S')}")
+                os.replace(path, kept)
+                print(f"warning: {path} is not JSON ({error}); kept as {kept}, its history is not carried", file=sys.stderr)
+                old = {}
+            if isinstance(old, dict):
+                earlier = old.get("history")
+                if isinstance(earlier, list):
+                    history = [h for h in earlier if isinstance(h, dict)]
+                elif "command" in old:
+                    history = [{k: old[k] for k in ("command", "preset", "runs") if k in old}]
+        record = {**{k: entry[k] for k in ("command", "preset", "runs")}, "history": [*history, entry]}
+        write_json(path, record)
 
 
 def main(argv: list[str] | None = None) -> int:

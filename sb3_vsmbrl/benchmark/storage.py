@@ -34,6 +34,7 @@ __all__ = [
     "load_run",
     "recorded_specs",
     "source_label",
+    "write_json",
     "write_run",
 ]
 
@@ -142,9 +143,15 @@ def write_run(
     if evaluations:
         _write_evaluations(run_dir / "evaluations.npz", evaluations)
     if done is not None:
-        tmp = run_dir / "done.json.tmp"
-        tmp.write_text(json.dumps(done, indent=2, sort_keys=True, default=str))
-        os.replace(tmp, run_dir / "done.json")
+        write_json(run_dir / "done.json", done)
+
+
+def write_json(path: Path, value: Any) -> None:
+    """Write ``value`` as JSON to ``path`` through a temporary file of this process's own, then rename it into place,
+    so a reader (or a second writer) never sees half a file."""
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(value, indent=2, sort_keys=True, default=str))
+    os.replace(tmp, path)
 
 
 class BadRun(ValueError):
