@@ -870,11 +870,13 @@ class VSMBRL(SAC):
         """Imagined critic updates for ``gradient_steps`` SAC updates: N each (paper §III-B), or
         ``imagined_updates_per_step``, ramped up over ``imagined_warmup`` env steps after the model's first fit;
         none from ``imagined_updates_until`` env steps on."""
-        if self.imagined_updates_until is not None and self.num_timesteps >= self.imagined_updates_until:
-            return 0
+        if self._first_model_fit is None or (
+            self.imagined_updates_until is not None and self.num_timesteps >= self.imagined_updates_until
+        ):
+            return 0  # before the first fit (the simulator's: at model_learning_starts), whatever the warm-up
         per_step = self.n_trajectories if self.imagined_updates_per_step is None else self.imagined_updates_per_step
         if self.imagined_warmup > 0:
-            since = 0 if self._first_model_fit is None else max(self.num_timesteps - self._first_model_fit, 0)
+            since = max(self.num_timesteps - self._first_model_fit, 0)
             share = min(since / self.imagined_warmup, 1.0)
             return round(per_step * gradient_steps * share)
         return per_step * gradient_steps
