@@ -167,11 +167,8 @@ def test_training_diagnostics_report_what_explains_a_run(tiny):
     assert d["deterministic_plans"] == 2 and 0 <= d["mean_overridden"] <= 2
 
 
-def test_the_simulators_imagined_updates_wait_for_model_learning_starts_without_a_warmup(tiny):
-    # The simulator plans (and fills D1) from learning_starts = 64; its imagined updates start at its first "fit",
-    # model_learning_starts = 96, also with imagined_warmup=0 (no ramp), as the README and the docstring say.
-    settings = {k: v for k, v in tiny.items() if k != "dynamics_kwargs"}
-    model = VSMBRL("MlpPolicy", "InvertedPendulum-v5", dynamics="simulator", seed=0, **settings)
+def _record_imagined_updates(model: VSMBRL) -> list[tuple[int, int, int]]:
+    """A list that fills, at each call of ``model._train_critic_imagined``, with (env step, updates asked, D1 size)."""
     calls = []
     train_imagined = model._train_critic_imagined
 
@@ -180,6 +177,15 @@ def test_the_simulators_imagined_updates_wait_for_model_learning_starts_without_
         return train_imagined(n_updates, batch_size)
 
     model._train_critic_imagined = record  # type: ignore[method-assign]
+    return calls
+
+
+def test_the_simulators_imagined_updates_wait_for_model_learning_starts_without_a_warmup(tiny):
+    # The simulator plans (and fills D1) from learning_starts = 64; its imagined updates start at its first "fit",
+    # model_learning_starts = 96, also with imagined_warmup=0 (no ramp), as the README and the docstring say.
+    settings = {k: v for k, v in tiny.items() if k != "dynamics_kwargs"}
+    model = VSMBRL("MlpPolicy", "InvertedPendulum-v5", dynamics="simulator", seed=0, **settings)
+    calls = _record_imagined_updates(model)
     model.learn(150)
     assert [n for t, n, _ in calls if t < 96] == [0] * (96 - 65) and calls[30][2] > 0  # D1 fills before 96
     assert [n for t, n, _ in calls if t >= 96] == [3] * (150 - 96 + 1)
@@ -187,14 +193,7 @@ def test_the_simulators_imagined_updates_wait_for_model_learning_starts_without_
 
 def test_imagined_updates_stop_at_imagined_updates_until_while_d1_fills_on(tiny, tmp_path):
     model = VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, imagined_updates_until=150, **tiny)
-    calls = []
-    train_imagined = model._train_critic_imagined
-
-    def record(n_updates: int, batch_size: int) -> float | None:
-        calls.append((model.num_timesteps, n_updates, model.imagined_buffer.size()))
-        return train_imagined(n_updates, batch_size)
-
-    model._train_critic_imagined = record  # type: ignore[method-assign]
+    calls = _record_imagined_updates(model)
     model.learn(200)
     # One SAC gradient step per env step; from the first fit (step 96) N = 3 imagined updates each, none from 150 on.
     assert [n for t, n, _ in calls if 96 <= t < 150] == [3] * (150 - 96)
