@@ -268,6 +268,11 @@ class EnsembleDynamics(OnboardModel):
         instead of a reshuffle of the same data
     :param aleatoric_noise: True: imagined steps sample the chosen elite's Gaussian (PETS's TS1); False (the default,
         by measurement in docs/benchmarks.md): its mean prediction
+    :param nll_beta: beta in [0, 1] of the training loss, the beta-NLL of Seitzer et al. (ICLR 2022): each output's
+        Gaussian NLL weighted by its predicted variance to the power beta, the weight held constant in the gradient.
+        0 (the default) is the plain NLL; 1 gives the means the gradient of a squared error, so outputs whose
+        variance the model shrinks (contact forces that are nearly always 0) no longer dominate the shared layers
+        and starve the others of their fit (Ant-v5: docs/benchmarks.md). The held-out loss is the plain NLL either way
     """
 
     def __init__(
@@ -291,7 +296,10 @@ class EnsembleDynamics(OnboardModel):
         max_train_samples: int | None = 10_000,
         bootstrap: bool = False,
         aleatoric_noise: bool = False,
+        nll_beta: float = 0.0,
     ) -> None:
+        if isinstance(nll_beta, bool) or not isinstance(nll_beta, (int, float)) or not 0.0 <= nll_beta <= 1.0:
+            raise ValueError(f"dynamics_kwargs: nll_beta must be a number in [0, 1], got {nll_beta!r}")
         if isinstance(holdout_ratio, bool) or not isinstance(holdout_ratio, (int, float)) or not 0.0 < holdout_ratio < 1.0:
             raise ValueError(f"dynamics_kwargs: holdout_ratio must be in (0, 1), got {holdout_ratio!r}")
         integers = dict(
@@ -321,6 +329,7 @@ class EnsembleDynamics(OnboardModel):
         self.max_epochs, self.patience, self.max_train_samples = max_epochs, patience, max_train_samples
         self.updates_per_fit = updates_per_fit
         self.bootstrap, self.aleatoric_noise = bool(bootstrap), bool(aleatoric_noise)
+        self.nll_beta = float(nll_beta)
         self.last_losses: dict[str, float] = {}
         #: (mean, std) of a VecNormalize the agent's observations went through, set by the agent before planning:
         #: the termination functions read raw observations (obs * std + mean). None: observations are raw.
@@ -356,10 +365,14 @@ class EnsembleDynamics(OnboardModel):
         return dict(self.last_losses)
 
     # ------------------------------------------------------------------ training
-    def _nll(self, x: th.Tensor, y: th.Tensor) -> th.Tensor:
-        """Gaussian NLL (constant dropped) per member: (E, b, D), (E, b, O) normalised -> (E,)."""
+    def _nll(self, x: th.Tensor, y: th.Tensor, beta: float = 0.0) -> th.Tensor:
+        """Gaussian NLL (constant dropped) per member: (E, b, D), (E, b, O) normalised -> (E,); with ``beta`` > 0 each
+        element weighted by its predicted variance ** beta, a constant in the gradient (``nll_beta``)."""
         mean, logvar = self.ensemble(x)
-        return (((mean - y) ** 2) * th.exp(-logvar) + logvar).mean(dim=(1, 2))
+        nll = ((mean - y) ** 2) * th.exp(-logvar) + logvar  # (E, b, O)
+        if beta > 0.0:
+            nll = nll * th.exp(beta * logvar.detach())
+        return nll.mean(dim=(1, 2))
 
     def fit_arrays(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, rewards: np.ndarray) -> dict[str, float]:
         """Train on transitions given as flat arrays (n, S), (n, A), (n, S), (n,); returns the losses."""
@@ -405,7 +418,7 @@ class EnsembleDynamics(OnboardModel):
             losses: list[th.Tensor] = []  # kept on the device, read once per epoch
             for start in range(0, n_train, self.batch_size):
                 idx = perm[:, start : start + self.batch_size]  # (E, b)
-                loss = self._nll(x_all[idx], y_norm[idx]).sum()
+                loss = self._nll(x_all[idx], y_norm[idx], self.nll_beta).sum()
                 loss = loss + 0.01 * (model.max_logvar.sum() - model.min_logvar.sum())
                 self.optimizer.zero_grad()
                 loss.backward()
