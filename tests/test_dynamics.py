@@ -218,3 +218,48 @@ def test_constant_columns_are_not_blown_up_by_normalisation():
     probe[:, 2] = 5.0
     out = model.step(probe, th.tensor(a[:4]))
     assert th.isfinite(out.obs).all() and (out.obs[:, :2] - probe[:, :2]).abs().max() < 5.0
+
+
+@pytest.mark.parametrize("beta", [0.0, 0.5, 1.0])
+def test_beta_nll_in_closed_form(beta):
+    """beta-NLL: the loss is the Gaussian NLL weighted by the variance ** beta, the weight a constant in the gradient,
+    so d/d mean = 2 (mean - y) var ** (beta - 1) and d/d logvar = (1 - (mean - y) ** 2 / var) var ** beta, per element
+    over the b * O elements of a member; beta = 0 is the plain NLL, beta = 1 the squared error's gradient for the means."""
+    g = th.Generator().manual_seed(0)
+    mean, logvar, y = (th.randn(2, 3, 4, generator=g, dtype=th.float64) for _ in range(3))
+    mean.requires_grad_(True)
+    logvar.requires_grad_(True)
+    loss = ensemble_module.gaussian_nll(mean, logvar, y, beta)
+    var, err, n = logvar.detach().exp(), (mean - y).detach(), 3 * 4
+    assert loss.shape == (2,)
+    th.testing.assert_close(loss.detach(), ((err**2 / var + logvar.detach()) * var**beta).mean(dim=(1, 2)))
+    loss.sum().backward()
+    th.testing.assert_close(mean.grad, 2 * err * var ** (beta - 1) / n)
+    th.testing.assert_close(logvar.grad, (1 - err**2 / var) * var**beta / n)
+
+
+@pytest.mark.parametrize("bad", [-0.1, 1.5, float("nan"), True, "1"])
+def test_nll_beta_is_checked(bad):
+    with pytest.raises(ValueError, match=r"dynamics_kwargs: nll_beta must be a number in \[0, 1\]"):
+        EnsembleDynamics(3, 2, never_terminates, nll_beta=bad)
+
+
+def test_nll_beta_trains_the_ensemble_with_its_loss(monkeypatch):
+    """A fit passes ``nll_beta`` to every training loss and reports the plain NLL on the held-out split."""
+    seen: list[float] = []
+    original = ensemble_module.gaussian_nll
+
+    def spy(mean, logvar, target, beta=0.0):
+        seen.append(beta)
+        return original(mean, logvar, target, beta)
+
+    monkeypatch.setattr(ensemble_module, "gaussian_nll", spy)
+    small = dict(n_members=2, n_elites=1, hidden_size=16, n_layers=1, max_epochs=2)
+    model = EnsembleDynamics(3, 2, never_terminates, **small)
+    model_b = EnsembleDynamics(3, 2, never_terminates, nll_beta=1.0, **small)
+    data = linear_system(600, np.random.default_rng(3))
+    model_b.fit_arrays(*data)
+    assert seen and set(seen) == {1.0, 0.0} and seen[-1] == 0.0  # training at beta, the held-out loss plain
+    seen.clear()
+    losses = model.fit_arrays(*data)
+    assert set(seen) == {0.0} and all(np.isfinite(v) for v in losses.values())

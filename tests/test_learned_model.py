@@ -387,3 +387,17 @@ def test_value_sum_steps_the_model_h_times_outside_training_rollouts(tiny, scori
     model.learn(1, reset_num_timesteps=False)
     assert len(calls) == tiny["horizon"] + 1
     assert model.imagined_buffer.size() - before == tiny["n_trajectories"] * (tiny["horizon"] + 1)
+
+
+def test_nll_beta_reaches_the_ensemble_and_the_zip(tiny, tmp_path):
+    """``dynamics_kwargs=dict(nll_beta=1.0)`` trains the agent's ensemble with beta-NLL past its first fit, and a saved
+    agent keeps it; the default is the plain NLL."""
+    assert VSMBRL("MlpPolicy", "Pendulum-v1", **tiny).dynamics_model.nll_beta == 0.0
+    settings = {**tiny, "dynamics_kwargs": {**tiny["dynamics_kwargs"], "nll_beta": 1.0}}
+    model = VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, **settings).learn(200)
+    assert model.dynamics_model.ready() and np.isfinite(model.dynamics_model.last_losses["train_loss"])
+    model.save(tmp_path / "m")
+    loaded = VSMBRL.load(tmp_path / "m")
+    assert loaded.dynamics_kwargs["nll_beta"] == 1.0 and loaded.dynamics_model.nll_beta == 1.0
+    with pytest.raises(ValueError, match="nll_beta"):
+        VSMBRL("MlpPolicy", "Pendulum-v1", **{**tiny, "dynamics_kwargs": {"nll_beta": 2.0}})

@@ -214,6 +214,16 @@ class ProbabilisticEnsemble(nn.Module):
         return out[:, : self.obs_dim], out[:, self.obs_dim]
 
 
+def gaussian_nll(mean: th.Tensor, logvar: th.Tensor, target: th.Tensor, beta: float = 0.0) -> th.Tensor:
+    """(E, b, O) predicted means, log-variances and targets -> (E,) the mean Gaussian NLL, constants dropped; with
+    ``beta`` > 0, each element weighted by its predicted variance ** beta, held constant in the gradient (beta-NLL,
+    ``EnsembleDynamics``'s ``nll_beta``): at beta = 1 the means get the gradient of the squared error."""
+    nll = (mean - target) ** 2 * th.exp(-logvar) + logvar  # (E, b, O)
+    if beta > 0.0:
+        nll = nll * th.exp(beta * logvar.detach())
+    return nll.mean(dim=(1, 2))
+
+
 def _elite_picks(noise: th.Tensor, n_elites: int) -> th.Tensor:
     """(G, 1 + O) draws -> (G,) elite slots in [0, K): column 0's normal CDF, uniform on [0, 1), times K (NaN: 0)."""
     return (0.5 * (1.0 + th.erf(noise[:, 0] / math.sqrt(2.0))) * n_elites).long().clamp_(0, n_elites - 1)
@@ -366,13 +376,9 @@ class EnsembleDynamics(OnboardModel):
 
     # ------------------------------------------------------------------ training
     def _nll(self, x: th.Tensor, y: th.Tensor, beta: float = 0.0) -> th.Tensor:
-        """Gaussian NLL (constant dropped) per member: (E, b, D), (E, b, O) normalised -> (E,); with ``beta`` > 0 each
-        element weighted by its predicted variance ** beta, a constant in the gradient (``nll_beta``)."""
+        """Gaussian NLL per member of the ensemble's prediction: (E, b, D), (E, b, O) normalised -> (E,)."""
         mean, logvar = self.ensemble(x)
-        nll = ((mean - y) ** 2) * th.exp(-logvar) + logvar  # (E, b, O)
-        if beta > 0.0:
-            nll = nll * th.exp(beta * logvar.detach())
-        return nll.mean(dim=(1, 2))
+        return gaussian_nll(mean, logvar, y, beta)
 
     def fit_arrays(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, rewards: np.ndarray) -> dict[str, float]:
         """Train on transitions given as flat arrays (n, S), (n, A), (n, S), (n,); returns the losses."""
