@@ -41,7 +41,8 @@ def episode(model: VSMBRL, planning: bool, probe: bool) -> None:
             totals[key] += float(info[key])
         step, done = step + 1, terminated or truncated
     parts = ", ".join(f"{key[7:]} {value:.1f}" for key, value in totals.items())
-    print(f"{'planner' if planning else 'actor'}: {step} steps, return {sum(totals.values()):.1f} ({parts}); mean |a|^2 {np.mean(norms):.3f}")
+    name = "planner" if planning else "actor"
+    print(f"{name}: {step} steps, return {sum(totals.values()):.1f} ({parts}); mean |a|^2 {np.mean(norms):.3f}")
 
 
 def probe_state(model: VSMBRL, env: gym.Env, sim: gym.Env, obs: np.ndarray) -> None:
