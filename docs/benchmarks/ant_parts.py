@@ -6,9 +6,10 @@ CHECKPOINT is a ``learn --checkpoints`` model (RUN/checkpoints/STEPS.zip); OVERR
 '{"critic_margin": 1.0}') is passed to ``VSMBRL.load``. Prints, for one deterministic episode (seed 1000) with the
 planner and one with the actor alone, the return split into Ant-v5's reward parts (survive, forward, ctrl, contact)
 and the mean squared norm of the actions taken. Then, at six states of the actor's episode, 256 candidate actions
-(the policy's mean and 255 samples): the correlation of the critic's Q (min of the twins) with the control cost
--0.5 |a|^2, of the model's predicted reward with the true one (64 candidates stepped on copies of the simulator),
-and the squared norm of the candidate with the highest Q against the mean action's. One torch thread.
+(the policy's mean and 255 samples): the correlation of the critic's Q (the one the planner scores with, the twins
+reduced by ``q_reduction``) with the control cost -0.5 |a|^2, of the model's predicted reward with the true one (64
+candidates stepped on copies of the simulator), and the squared norm of the candidate with the highest Q against the
+mean action's. One torch thread.
 """
 
 import json
@@ -50,7 +51,7 @@ def probe_state(model: VSMBRL, env: gym.Env, sim: gym.Env, obs: np.ndarray) -> N
     with th.no_grad():
         actions, _ = model.actor.action_log_prob(state)  # (256, A)
         actions[0] = model.actor(state[:1], deterministic=True)[0]
-        q = th.min(th.cat(model.critic(state, actions), dim=1), dim=1).values.numpy()  # (256,)
+        q = model._planner_fns()[1](state, actions).numpy()  # (256,) the Q the planner scores with
         model_reward = model.dynamics_model.step(state, actions).reward.numpy()  # (256,)
     ctrl = -0.5 * (actions.numpy() ** 2).sum(axis=1)
     true_reward = []
