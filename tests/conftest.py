@@ -1,6 +1,7 @@
 import os
 from pathlib import Path
 
+import gymnasium as gym
 import pytest
 import torch as th
 
@@ -26,3 +27,18 @@ def tiny() -> dict:
         imagined_buffer_size=2000,
         imagined_warmup=0,
     )
+
+
+@pytest.fixture
+def make_env():
+    """``gym.make`` that skips the test when the id needs the Menagerie Cassie model and no copy is available (the
+    tests never download it)."""
+    from sb3_vsmbrl.envs.cassie import CassieModelNotFoundError
+
+    def make(env_id: str, **kwargs) -> gym.Env:
+        try:
+            return gym.make(env_id, **kwargs)
+        except CassieModelNotFoundError:
+            pytest.skip("the Menagerie Cassie model is not available")
+
+    return make

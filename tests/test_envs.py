@@ -115,8 +115,8 @@ def test_registered_ids_against_base_env(sparse_id: str, max_episode_steps: int 
 
 
 @pytest.mark.parametrize("env_id", PACKAGE_IDS)
-def test_env_checker(env_id: str) -> None:
-    env = gym.make(env_id)
+def test_env_checker(env_id: str, make_env) -> None:
+    env = make_env(env_id)
     with warnings.catch_warnings():
         # The point is to check the wrapped env; the checker only warns that it is not the raw one, and that the
         # MuJoCo envs' observation bounds are infinite (as Gymnasium defines them).

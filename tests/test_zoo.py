@@ -166,7 +166,7 @@ def test_paper_settings() -> None:
 
 
 @pytest.mark.parametrize("algo, env_id", [(algo, env_id) for algo in sorted(ALGOS) for env_id in load_yaml(algo)])
-def test_every_entry_makes_and_builds(algo: str, env_id: str) -> None:
+def test_every_entry_makes_and_builds(algo: str, env_id: str, make_env) -> None:
     """Every id makes, every key is an argument of the algorithm (or one the zoo consumes), and the model builds."""
     entry = load_yaml(algo)[env_id]
     accepted = set(inspect.signature(ALGOS[algo].__init__).parameters)
@@ -174,7 +174,7 @@ def test_every_entry_makes_and_builds(algo: str, env_id: str) -> None:
     if "dynamics_kwargs" in entry:
         model_args = set(inspect.signature(EnsembleDynamics.__init__).parameters)
         assert set(entry["dynamics_kwargs"]) <= model_args
-    env = gym.make("Pendulum-v1" if env_id == "default" else env_id)  # the zoo's entry for every other id
+    env = make_env("Pendulum-v1" if env_id == "default" else env_id)  # the zoo's entry for every other id
     kwargs = {k: v for k, v in entry.items() if k not in ZOO_KEYS}
     # Small buffers: building the model is what is checked, not allocating a million transitions.
     kwargs["buffer_size"] = 1000
