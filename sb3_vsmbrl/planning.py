@@ -138,7 +138,8 @@ def shoot(
         if it scores higher than candidate 0 under every one of the R draws; the best eligible one is taken, else
         the mean action (any valid candidate where the mean one is invalid). The planner then overrides its policy
         only where every draw of the model's uncertainty agrees that it should
-    :param margin: kappa >= 0; with ``include_mean`` and kappa > 0, a candidate other than the policy's mean one is
+    :param margin: kappa >= 0; with kappa > 0, a candidate other than candidate 0 (the policy's mean one with
+        ``include_mean``, else the policy's own first sample, the action the policy alone would take) is
         eligible only if its score beats candidate 0's by more than kappa * (U_n + U_0) / 2, where U_n is the
         candidate's value uncertainty summed as eq. 6 sums its values: sum_t gamma^t alive_t spread(s_t, a_t) (the
         mean over the R draws). Eligibility otherwise works as with ``consensus`` (both may be on). The planner then
@@ -166,8 +167,6 @@ def shoot(
         raise ValueError("consensus=True needs include_mean=True: it compares every candidate with the policy's mean one")
     if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not 0.0 <= margin < float("inf"):
         raise ValueError(f"margin must be a finite number >= 0, got {margin!r}")
-    if margin != 0.0 and not include_mean:
-        raise ValueError(f"margin={margin!r} needs include_mean=True: it compares every candidate with the policy's mean one")
     if margin != 0.0 and spread_fn is None:
         raise ValueError(f"margin={margin!r} needs spread_fn: the value uncertainty the margin is measured in")
     D = model.noise_dim
@@ -248,7 +247,7 @@ def shoot(
             spread = spread.reshape(B, R, N).mean(dim=1)
             wins &= scores - scores[:, :1] > margin * 0.5 * (spread + spread[:, :1])
         wins[:, 0] = True
-        # Where the mean candidate itself is invalid, there is nothing to beat: every valid candidate is eligible.
+        # Where candidate 0 itself is invalid, there is nothing to beat: every valid candidate is eligible.
         eligible = valid & (wins | ~valid[:, :1])  # (B, N)
         best = th.where(eligible, scores, -th.inf).argmax(dim=1)  # (B,)
     else:

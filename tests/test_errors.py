@@ -104,6 +104,8 @@ def test_dynamics_kwargs_of_the_wrong_model_are_named():
         (dict(critic_margin=-0.5), "critic_margin"),
         (dict(critic_margin=float("nan")), "critic_margin"),
         (dict(critic_margin="1"), "critic_margin"),
+        (dict(train_critic_margin=-1.0), "train_critic_margin"),
+        (dict(train_critic_margin=True), "train_critic_margin"),
         (dict(eval_n_trajectories=0), "eval_n_trajectories"),
         (dict(eval_n_trajectories=1.5), "eval_n_trajectories"),
         (dict(eval_horizon=-1), "eval_horizon"),
@@ -140,6 +142,7 @@ def test_a_scoring_whose_output_depends_on_the_horizon_is_refused():
         (dict(imagined_batch_size=10**7), "imagined_batch_size"),
         (dict(consensus_draws=-2), "consensus_draws"),
         (dict(critic_margin=float("inf")), "critic_margin"),
+        (dict(train_critic_margin=float("nan")), "train_critic_margin"),
     ],
 )
 def test_load_checks_what_the_constructor_checks(tiny, tmp_path, overrides, name):

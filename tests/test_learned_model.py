@@ -285,6 +285,32 @@ def test_critic_margin_changes_deterministic_plans_only_and_load_switches_it_on(
     assert (plan.best == 0).sum() > (plain.best == 0).sum()  # it keeps the policy's mean action more often
 
 
+def test_train_critic_margin_changes_training_plans_only(tiny, tmp_path):
+    model = VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, **tiny).learn(200)
+    model.save(tmp_path / "m")
+    margin = VSMBRL.load(tmp_path / "m", train_critic_margin=1.0)
+    assert margin.train_critic_margin == 1.0 and margin.critic_margin == 0.0
+    obs = th.randn(64, 3, generator=th.Generator().manual_seed(0))
+    plain, plan = model.plan(obs, deterministic=True), margin.plan(obs, deterministic=True)  # unchanged
+    assert th.equal(plain.actions, plan.actions) and th.equal(plain.best, plan.best)
+    margin._train_generator.set_state(model._train_generator.get_state())
+    plain, plan = model.plan(obs), margin.plan(obs)
+    assert th.equal(plain.scores, plan.scores)  # the same candidates and scores
+    r = plan.rollout
+    q1, q2 = (q.squeeze(-1) for q in margin.critic(r.obs.reshape(-1, 3), r.actions.reshape(-1, 1)))
+    spread = th.where(r.ok, (q1 - q2).abs().reshape(r.ok.shape), 0.0)  # (H+1, B, N)
+    from sb3_vsmbrl.scoring import value_sum
+
+    u = value_sum(spread, spread.permute(1, 2, 0), r.alive.permute(1, 2, 0), margin.gamma)  # (B, N)
+    # The reference is candidate 0, the policy's own first sample: the action SAC alone would take.
+    eligible = plan.scores - plan.scores[:, :1] > 0.5 * (u + u[:, :1])
+    eligible[:, 0] = True
+    expected = th.where(eligible, plan.scores, -th.inf).argmax(dim=1)
+    assert th.equal(plan.best, expected)
+    assert th.equal(plan.actions, r.actions[0, th.arange(64), expected])
+    assert (plan.best == 0).sum() > (plain.best == 0).sum()  # it keeps the policy's sample more often
+
+
 def test_consensus_draws_change_deterministic_plans_only_and_load_switches_them_on(tiny, tmp_path):
     model = VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, **tiny).learn(200)
     model.save(tmp_path / "m")

@@ -312,26 +312,33 @@ def abs_action_spread(obs, actions):
     return actions[:, 0].abs()
 
 
-@pytest.mark.parametrize("margin", [0.0, 0.3, 100.0])
-def test_margin_takes_another_candidate_only_by_more_than_the_spread(margin):
+@pytest.mark.parametrize("include_mean", [True, False])
+@pytest.mark.parametrize("case", ["none", "some", "all"])
+def test_margin_takes_another_candidate_only_by_more_than_the_spread(case, include_mean):
+    """Candidate 0 is the reference: the policy's mean action in a deterministic plan, its own first sample in a
+    training plan (``train_critic_margin``). ``case``: how many envs the margin keeps on candidate 0."""
+    margin = {"none": 0.0, "some": 0.3 if include_mean else 8.0, "all": 100.0}[case]
     s0 = th.tensor([[0.0], [0.6], [-0.3], [-1.5]])
     H, gamma = 2, 0.9
     args = (s0, LinearModel(), fixed_policy, critic, value_sum, 5, H, gamma)
-    plan = shoot(*args, include_mean=True, action_dim=1, margin=margin, spread_fn=abs_action_spread)
-    plain = shoot(*args, include_mean=True, action_dim=1)
+    plan = shoot(*args, include_mean=include_mean, action_dim=1, margin=margin, spread_fn=abs_action_spread)
+    plain = shoot(*args, include_mean=include_mean, action_dim=1)
     assert th.equal(plan.scores, plain.scores)  # the margin changes which candidate is taken, not the scores
-    first = th.cat([th.tensor([0.25]), CANDIDATES[1:]]).abs()  # (N,) |a_0| of each candidate
-    spread = first + 0.25 * (gamma + gamma**2)  # (N,) U_n, closed form
+    reference = 0.25 if include_mean else CANDIDATES[0].item()  # candidate 0's first action
+    first = th.cat([th.tensor([reference]), CANDIDATES[1:]]).abs()  # (N,) |a_0| of each candidate
+    # (N,) U_n, closed form: every later action is the mean 0.25 with a mean, the candidate's own sample without
+    later = 0.25 * th.ones(5) if include_mean else CANDIDATES.abs()
+    spread = first + later * (gamma + gamma**2)
     eligible = plain.scores - plain.scores[:, :1] > margin * 0.5 * (spread + spread[0])  # (B, N)
     eligible[:, 0] = True
     expected = th.where(eligible, plain.scores, -th.inf).argmax(dim=1)
     assert th.equal(plan.best, expected)
-    if margin == 0.0:
+    if case == "none":
         assert th.equal(plan.best, plain.scores.argmax(dim=1))
-    elif margin == 0.3:  # both outcomes: some envs keep the mean action, others take a candidate that wins enough
+    elif case == "some":  # both outcomes: some envs keep candidate 0's action, others take one that wins enough
         assert (expected == 0).any() and (expected != 0).any() and not th.equal(expected, plain.best)
     else:
-        assert (plan.best == 0).all() and th.equal(plan.actions, th.full((4, 1), 0.25))
+        assert (plan.best == 0).all() and th.equal(plan.actions, th.full((4, 1), reference))
 
 
 def test_margin_is_checked():
@@ -339,10 +346,9 @@ def test_margin_is_checked():
     for bad in (-0.1, float("nan"), float("inf"), True, "1"):
         with pytest.raises(ValueError, match="margin"):
             shoot(*args, include_mean=True, action_dim=1, margin=bad, spread_fn=abs_action_spread)
-    with pytest.raises(ValueError, match="include_mean"):
-        shoot(*args, action_dim=1, margin=1.0, spread_fn=abs_action_spread)
-    with pytest.raises(ValueError, match="spread_fn"):
-        shoot(*args, include_mean=True, action_dim=1, margin=1.0)
+    for include_mean in (True, False):
+        with pytest.raises(ValueError, match="spread_fn"):
+            shoot(*args, include_mean=include_mean, action_dim=1, margin=1.0)
 
 
 class RecordingLogger:

@@ -121,6 +121,7 @@ SETTINGS = (
     "common_noise",
     "consensus_draws",
     "critic_margin",
+    "train_critic_margin",
     "eval_n_trajectories",
     "eval_horizon",
     "imagined_horizon",
@@ -180,9 +181,11 @@ def check_settings(**settings: Any) -> None:
         raise ValueError(f"dynamics={settings['dynamics']!r} is unknown: use one of {list(DYNAMICS)}")
     if settings["q_reduction"] not in ("min", "mean"):
         raise ValueError(f"q_reduction={settings['q_reduction']!r} is unknown: use 'min' or 'mean'")
-    margin = settings["critic_margin"]
-    if isinstance(margin, bool) or not isinstance(margin, (int, float, np.integer, np.floating)) or not 0.0 <= margin < np.inf:
-        raise ValueError(f"critic_margin must be a finite number >= 0, got {margin!r}")
+    for name in ("critic_margin", "train_critic_margin"):
+        margin = settings[name]
+        number = not isinstance(margin, bool) and isinstance(margin, (int, float, np.integer, np.floating))
+        if not number or not 0.0 <= margin < np.inf:
+            raise ValueError(f"{name} must be a finite number >= 0, got {margin!r}")
     for name in ("planning", "common_noise"):
         if not isinstance(settings[name], (bool, np.bool_)):
             raise ValueError(f"{name} must be True or False, got {settings[name]!r}")
@@ -264,6 +267,11 @@ class VSMBRL(SAC):
         plan; training plans are unchanged, so ``VSMBRL.load(path, critic_margin=1.0)`` switches it on a trained
         model, and it combines with ``consensus_draws``. Needs ``n_critics >= 2`` to have a disagreement (with one
         critic every candidate's U is 0 and the margin is 0). Opt-in; measured in docs/benchmarks.md
+    :param train_critic_margin: kappa for the training plans, which choose the actions that collect the data: 0
+        (the paper) takes the best-scoring candidate; kappa > 0 takes another candidate than the policy's own first
+        sample (candidate 0, the action SAC alone would take) only if it wins by more than kappa times the twin
+        critics' disagreement, as ``critic_margin`` does for the mean action. Changes what the agent learns from;
+        one more critic pass per training plan. Opt-in; measured in docs/benchmarks.md
     :param eval_n_trajectories: candidates of a deterministic plan (evaluation, deployment); None uses
         ``n_trajectories`` (the paper). Training plans and the imagined updates keep ``n_trajectories``, so
         ``VSMBRL.load(path, eval_n_trajectories=16)`` changes how a trained agent acts and nothing of how it learns.
@@ -339,6 +347,7 @@ class VSMBRL(SAC):
         common_noise: bool = True,
         consensus_draws: int = 0,
         critic_margin: float = 0.0,
+        train_critic_margin: float = 0.0,
         eval_n_trajectories: int | None = None,
         eval_horizon: int | None = None,
         imagined_horizon: int | None = None,
@@ -417,6 +426,7 @@ class VSMBRL(SAC):
         self.common_noise = bool(common_noise)
         self.consensus_draws = consensus_draws
         self.critic_margin = critic_margin
+        self.train_critic_margin = train_critic_margin
         self.eval_n_trajectories = eval_n_trajectories
         self.eval_horizon = eval_horizon
         self.imagined_horizon = imagined_horizon
@@ -594,7 +604,7 @@ class VSMBRL(SAC):
             batch_invariant=deterministic,
             draws=int(self.consensus_draws) if deterministic and self.consensus_draws > 0 else 1,
             consensus=deterministic and self.consensus_draws > 0,
-            margin=float(self.critic_margin) if deterministic else 0.0,
+            margin=float(self.critic_margin if deterministic else self.train_critic_margin),
             spread_fn=spread_fn,
             last_step=self._collecting or reads_rewards(self.scorer),
             score_steps=score_steps,
