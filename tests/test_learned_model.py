@@ -259,6 +259,20 @@ def test_load_merges_dynamics_kwargs_into_the_saved_ones(tiny, tmp_path):
     assert loaded.plan(obs, deterministic=True).actions.shape == (2, 1)
 
 
+def margin_choice(model, plan, kappa=1.0):
+    """(B,) the candidate a plan with margin kappa takes, from its own rollout: another than candidate 0 only where it
+    wins by more than kappa times the twin critics' disagreement, summed over its rollout as eq. 6 sums its values."""
+    from sb3_vsmbrl.scoring import value_sum
+
+    r = plan.rollout
+    q1, q2 = (q.squeeze(-1) for q in model.critic(r.obs.reshape(-1, 3), r.actions.reshape(-1, 1)))
+    spread = th.where(r.ok, (q1 - q2).abs().reshape(r.ok.shape), 0.0)  # (H+1, B, N)
+    u = value_sum(spread, spread.permute(1, 2, 0), r.alive.permute(1, 2, 0), model.gamma)  # (B, N)
+    eligible = plan.scores - plan.scores[:, :1] > kappa * 0.5 * (u + u[:, :1])
+    eligible[:, 0] = True
+    return th.where(eligible, plan.scores, -th.inf).argmax(dim=1)
+
+
 def test_critic_margin_changes_deterministic_plans_only_and_load_switches_it_on(tiny, tmp_path):
     model = VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, **tiny).learn(200)
     model.save(tmp_path / "m")
@@ -269,19 +283,8 @@ def test_critic_margin_changes_deterministic_plans_only_and_load_switches_it_on(
     a, b = model.plan(obs), margin.plan(obs)  # training plans: unchanged
     assert th.equal(a.actions, b.actions) and th.equal(a.scores, b.scores)
     plain, plan = model.plan(obs, deterministic=True), margin.plan(obs, deterministic=True)
-    assert th.equal(plain.scores, plan.scores)
-    # The same candidates and scores; another than the mean one only where it wins by more than the critics'
-    # disagreement, summed over its rollout as eq. 6 sums its values.
-    r = plan.rollout
-    q1, q2 = (q.squeeze(-1) for q in margin.critic(r.obs.reshape(-1, 3), r.actions.reshape(-1, 1)))
-    spread = th.where(r.ok, (q1 - q2).abs().reshape(r.ok.shape), 0.0)  # (H+1, B, N)
-    from sb3_vsmbrl.scoring import value_sum
-
-    u = value_sum(spread, spread.permute(1, 2, 0), r.alive.permute(1, 2, 0), margin.gamma)  # (B, N)
-    eligible = plan.scores - plan.scores[:, :1] > 0.5 * (u + u[:, :1])
-    eligible[:, 0] = True
-    expected = th.where(eligible, plan.scores, -th.inf).argmax(dim=1)
-    assert th.equal(plan.best, expected)
+    assert th.equal(plain.scores, plan.scores)  # the same candidates and scores; candidate 0: the mean action
+    assert th.equal(plan.best, margin_choice(margin, plan))
     assert (plan.best == 0).sum() > (plain.best == 0).sum()  # it keeps the policy's mean action more often
 
 
@@ -296,18 +299,10 @@ def test_train_critic_margin_changes_training_plans_only(tiny, tmp_path):
     margin._train_generator.set_state(model._train_generator.get_state())
     plain, plan = model.plan(obs), margin.plan(obs)
     assert th.equal(plain.scores, plan.scores)  # the same candidates and scores
-    r = plan.rollout
-    q1, q2 = (q.squeeze(-1) for q in margin.critic(r.obs.reshape(-1, 3), r.actions.reshape(-1, 1)))
-    spread = th.where(r.ok, (q1 - q2).abs().reshape(r.ok.shape), 0.0)  # (H+1, B, N)
-    from sb3_vsmbrl.scoring import value_sum
-
-    u = value_sum(spread, spread.permute(1, 2, 0), r.alive.permute(1, 2, 0), margin.gamma)  # (B, N)
     # The reference is candidate 0, the policy's own first sample: the action SAC alone would take.
-    eligible = plan.scores - plan.scores[:, :1] > 0.5 * (u + u[:, :1])
-    eligible[:, 0] = True
-    expected = th.where(eligible, plan.scores, -th.inf).argmax(dim=1)
+    expected = margin_choice(margin, plan)
     assert th.equal(plan.best, expected)
-    assert th.equal(plan.actions, r.actions[0, th.arange(64), expected])
+    assert th.equal(plan.actions, plan.rollout.actions[0, th.arange(64), expected])
     assert (plan.best == 0).sum() > (plain.best == 0).sum()  # it keeps the policy's sample more often
 
 
