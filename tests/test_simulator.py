@@ -461,14 +461,10 @@ def test_envs_the_model_copies_are_accepted_and_set_env_is_checked():
     assert model.env is not env
 
 
-def test_cassie_with_an_expert_is_refused():
+def test_cassie_with_an_expert_is_refused(make_env):
     from sb3_vsmbrl import VSMBRL
-    from sb3_vsmbrl.envs.cassie import CassieModelNotFoundError
 
-    try:
-        env = gym.make("CassieWalk-v0", expert=lambda obs: np.zeros(10))
-    except CassieModelNotFoundError:
-        pytest.skip("the Menagerie Cassie model is not available")
+    env = make_env("CassieWalk-v0", expert=lambda obs: np.zeros(10))
     with pytest.raises(ValueError, match="built with expert=<function"):
         VSMBRL("MlpPolicy", env, dynamics="simulator", policy_kwargs=dict(net_arch=[8]))
 
