@@ -196,11 +196,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             if name in variants:
                 raise ValueError(f"--variant {name!r} is given twice")
             variants[name] = overrides
-        print(f"{'run':60s} {'steps':>7}  {'variant':14s} {'return':>10}")
+        # Flushed: a re-evaluation runs for minutes per run, and its log is usually a file (block-buffered).
+        print(f"{'run':60s} {'steps':>7}  {'variant':14s} {'return':>10}", flush=True)
         for run in args.runs:
             rows = reevaluate_run(Path(run), variants, args.episodes, args.last)
             for row in rows:
-                print(f"{run:60s} {row['timesteps']:>7}  {row['variant']:14s} {row['return_mean']:10.1f}")
+                print(f"{run:60s} {row['timesteps']:>7}  {row['variant']:14s} {row['return_mean']:10.1f}", flush=True)
     except ValueError as error:
         raise SystemExit(f"reevaluate: {error}") from error
     return 0
