@@ -255,8 +255,8 @@ def test_nll_beta_trains_the_ensemble_with_its_loss(monkeypatch):
 
     monkeypatch.setattr(ensemble_module, "gaussian_nll", spy)
     small = dict(n_members=2, n_elites=1, hidden_size=16, n_layers=1, max_epochs=2)
-    model = EnsembleDynamics(3, 2, never_terminates, **small)
-    model_b = EnsembleDynamics(3, 2, never_terminates, nll_beta=1.0, **small)
+    model = EnsembleDynamics(3, 2, never_terminates, nll_beta=0.0, **small)
+    model_b = EnsembleDynamics(3, 2, never_terminates, **small)  # the default: beta-NLL at beta = 1
     data = linear_system(600, np.random.default_rng(3))
     model_b.fit_arrays(*data)
     assert seen and set(seen) == {1.0, 0.0} and seen[-1] == 0.0  # training at beta, the held-out loss plain

@@ -411,14 +411,17 @@ def test_value_sum_steps_the_model_h_times_outside_training_rollouts(tiny, scori
 
 
 def test_nll_beta_reaches_the_ensemble_and_the_zip(tiny, tmp_path):
-    """``dynamics_kwargs=dict(nll_beta=1.0)`` trains the agent's ensemble with beta-NLL past its first fit, and a saved
-    agent keeps it; the default is the plain NLL."""
-    assert VSMBRL("MlpPolicy", "Pendulum-v1", **tiny).dynamics_model.nll_beta == 0.0
-    settings = {**tiny, "dynamics_kwargs": {**tiny["dynamics_kwargs"], "nll_beta": 1.0}}
+    """The default ensemble trains with beta-NLL (beta = 1); ``dynamics_kwargs=dict(nll_beta=0.0)`` restores the plain
+    NLL past the first fit, a saved agent keeps it, and ``load`` can change it."""
+    assert VSMBRL("MlpPolicy", "Pendulum-v1", **tiny).dynamics_model.nll_beta == 1.0
+    settings = {**tiny, "dynamics_kwargs": {**tiny["dynamics_kwargs"], "nll_beta": 0.0}}
     model = VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, **settings).learn(200)
     assert model.dynamics_model.ready() and np.isfinite(model.dynamics_model.last_losses["train_loss"])
     model.save(tmp_path / "m")
     loaded = VSMBRL.load(tmp_path / "m")
-    assert loaded.dynamics_kwargs["nll_beta"] == 1.0 and loaded.dynamics_model.nll_beta == 1.0
+    assert loaded.dynamics_kwargs["nll_beta"] == 0.0 and loaded.dynamics_model.nll_beta == 0.0
+    again = VSMBRL.load(tmp_path / "m", dynamics_kwargs={"nll_beta": 0.5})  # merged into the saved settings
+    assert again.dynamics_model.nll_beta == 0.5 and again.dynamics_model.ready()
+    assert again.dynamics_kwargs == {**loaded.dynamics_kwargs, "nll_beta": 0.5}
     with pytest.raises(ValueError, match="nll_beta"):
         VSMBRL("MlpPolicy", "Pendulum-v1", **{**tiny, "dynamics_kwargs": {"nll_beta": 2.0}})

@@ -280,9 +280,10 @@ class EnsembleDynamics(OnboardModel):
         by measurement in docs/benchmarks.md): its mean prediction
     :param nll_beta: beta in [0, 1] of the training loss, the beta-NLL of Seitzer et al. (ICLR 2022): each output's
         Gaussian NLL weighted by its predicted variance to the power beta, the weight held constant in the gradient.
-        0 (the default) is the plain NLL; 1 gives the means the gradient of a squared error, so outputs whose
-        variance the model shrinks (contact forces that are nearly always 0) no longer dominate the shared layers
-        and starve the others of their fit (Ant-v5: docs/benchmarks.md). The held-out loss is the plain NLL either way
+        1 (the default, by measurement in docs/benchmarks.md, table R) gives the means the gradient of a squared
+        error, so outputs whose variance the model shrinks (contact forces that are nearly always 0) no longer
+        dominate the shared layers and starve the others of their fit; 0 is the plain NLL, the default before those
+        measurements (CHANGELOG.md). The held-out loss is the plain NLL either way
     """
 
     def __init__(
@@ -306,7 +307,7 @@ class EnsembleDynamics(OnboardModel):
         max_train_samples: int | None = 10_000,
         bootstrap: bool = False,
         aleatoric_noise: bool = False,
-        nll_beta: float = 0.0,
+        nll_beta: float = 1.0,
     ) -> None:
         if isinstance(nll_beta, bool) or not isinstance(nll_beta, (int, float)) or not 0.0 <= nll_beta <= 1.0:
             raise ValueError(f"dynamics_kwargs: nll_beta must be a number in [0, 1], got {nll_beta!r}")

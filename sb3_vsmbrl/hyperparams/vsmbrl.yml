@@ -41,6 +41,7 @@ Hopper-v5: &paper
     hidden_size: 200
     n_layers: 4
     learning_rate: !!float 1e-3
+    nll_beta: 1.0  # beta-NLL (0: the plain Gaussian NLL), measured in docs/benchmarks.md, table R
 
 Ant-v5:
   <<: *paper
