@@ -971,3 +971,18 @@ def test_git_state_names_the_commit_and_uncommitted_changes(tmp_path):
     assert describe_source("abc", state) == f"code abc from {package.resolve()} (commit {head} + uncommitted changes)"
     assert storage.source_label(state) == f"commit {head} + uncommitted changes"
     assert storage.source_label({"commit": None}) == storage.source_label(None) == ""
+
+
+def test_the_actor_alone_is_evaluated_on_the_planners_episodes(tmp_path):
+    """A run's actor-alone evaluation starts from the same states as its planner's: with one candidate the planner's
+    deterministic action is the policy's mean action, so the two must score every episode alike. (With separate
+    start-state streams, as before, they differ.)"""
+    budget = SMOKE.envs[0]
+    spec = learn.make_spec(SMOKE, budget, "value_sum-ensemble+n1", 0, variants={"n1": {"n_trajectories": 1}})
+    result = learn.run_job(spec, None)
+    results, policy = np.array(result["evaluations"]["results"]), np.array(result["evaluations"]["policy_results"])
+    assert results.shape == policy.shape == (len(result["rows"]), SMOKE.n_eval_episodes)
+    assert len(np.unique(results)) > 1  # episodes that differ, so equal columns are not a coincidence
+    np.testing.assert_allclose(policy, results, rtol=1e-6)
+    lengths = np.array(result["evaluations"]["ep_lengths"])
+    assert (lengths >= 1).all()

@@ -154,9 +154,10 @@ def run_job(spec: RunSpec, run_dir: str | None = None, threads: int = 1, checkpo
     diagnostics: list[dict[str, float | None]] = []
     evaluations: dict[str, list[Any]] = {"timesteps": [], "results": [], "ep_lengths": [], "policy_results": []}
 
-    # Evaluation episodes draw their start states from their own stream, the same for every method of a seed; the
-    # actor-alone evaluation has a stream of its own, so it leaves the planner's evaluation episodes unchanged.
-    eval_env, policy_env = make_eval_env(spec.env_id, spec.seed + 10_000), make_eval_env(spec.env_id, spec.seed + 20_000)
+    # Evaluation episodes draw their start states from their own stream, the same for every method of a seed. The
+    # actor alone runs on a twin env seeded alike: the same start states as the planner's episodes (a paired
+    # comparison; each evaluation resets both envs the same number of times), and the planner's stream untouched.
+    eval_env, policy_env = make_eval_env(spec.env_id, spec.seed + 10_000), make_eval_env(spec.env_id, spec.seed + 10_000)
     clock = {"start": time.perf_counter(), "eval": 0.0}
 
     def evaluate(model: Any) -> None:

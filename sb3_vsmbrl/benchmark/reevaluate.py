@@ -44,7 +44,8 @@ ACTING_SETTINGS = (
 #: take the policy's mean action (empty for the actor alone, and where no plan was made: a model not fitted yet).
 FIELDS = ("timesteps", "variant", "return_mean", "return_std", "length_mean", "episodes", "override_share")
 #: Evaluation envs are seeded with the run's seed plus this plus the checkpoint's step: other start states than the
-#: run's own evaluations (seed + 10_000 and + 20_000, drawn on from one stream), the same for every variant.
+#: run's own evaluations (seed + 10_000, drawn on from one stream; before 2026-12-25 the actor alone's were + 20_000),
+#: the same for every variant.
 SEED_OFFSET = 30_000
 
 
