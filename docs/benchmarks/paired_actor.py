@@ -65,7 +65,7 @@ def main() -> None:
     parser.add_argument("runs", nargs="+", type=Path)
     parser.add_argument("--last", type=int, default=3)
     args = parser.parse_args()
-    print("| run | replay check: max abs diff | planner, last | actor, its own episodes, last | actor, planner's episodes, last |")
+    print("| run | replay check: max abs diff | planner, last | actor, own episodes, last | actor, planner's episodes, last |")
     print("|---|---|---|---|---|")
     for run in args.runs:
         rows = replay(run)
