@@ -11,10 +11,12 @@ weights that evaluation used), in order, as the run drew them:
 
 Usage (one thread; RUN is a run folder with ``done.json``, ``eval.csv`` and ``checkpoints/``)::
 
-    PYTHONPATH=. python docs/benchmarks/paired_actor.py RUN [RUN ...] [--last 3]
+    PYTHONPATH=. python docs/benchmarks/paired_actor.py RUN [RUN ...] [--last 3] [--reuse]
 
 Writes ``RUN/paired_actor.csv`` (timesteps, the planner's recorded return, the actor's recorded return, the actor's
-return on the planner's episodes) and prints, per run, the mean of the last ``--last`` evaluations of each.
+return on the planner's episodes) and prints, per run, the mean of the last ``--last`` evaluations of each and the
+AUC (the harness's: the trapezoid mean over training) of the planner and of the actor on its episodes. ``--reuse``
+reads an existing ``paired_actor.csv`` instead of playing the episodes again.
 """
 
 from __future__ import annotations
@@ -23,6 +25,10 @@ import argparse
 import csv
 import json
 from pathlib import Path
+
+import numpy as np
+
+from sb3_vsmbrl.benchmark.report import normalized_auc
 
 
 def replay(run: Path) -> list[dict[str, float]]:
@@ -64,24 +70,34 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("runs", nargs="+", type=Path)
     parser.add_argument("--last", type=int, default=3)
+    parser.add_argument("--reuse", action="store_true")
     args = parser.parse_args()
-    print("| run | replay check: max abs diff | planner, last | actor, own episodes, last | actor, planner's episodes, last |")
-    print("|---|---|---|---|---|")
+    print(
+        f"| run | replay check: max abs diff | planner, last {args.last} | actor, own episodes | actor, planner's episodes"
+        " | AUC: planner / actor on its episodes |"
+    )
+    print("|---|---|---|---|---|---|")
     for run in args.runs:
-        rows = replay(run)
-        with open(run / "paired_actor.csv", "w", newline="") as file:
-            writer = csv.DictWriter(file, fieldnames=list(rows[0]))
-            writer.writeheader()
-            writer.writerows(rows)
+        if args.reuse and (run / "paired_actor.csv").exists():
+            with open(run / "paired_actor.csv", newline="") as file:
+                rows = [{key: float(value) for key, value in row.items()} for row in csv.DictReader(file)]
+        else:
+            rows = replay(run)
+            with open(run / "paired_actor.csv", "w", newline="") as file:
+                writer = csv.DictWriter(file, fieldnames=list(rows[0]))
+                writer.writeheader()
+                writer.writerows(rows)
         check = max(abs(r["replayed_policy_return_mean"] - r["policy_return_mean"]) for r in rows)
         tail = rows[-args.last :]
 
         def mean(key: str, tail: list[dict[str, float]] = tail) -> float:
             return sum(r[key] for r in tail) / len(tail)
 
+        steps = np.array([r["timesteps"] for r in rows])
+        auc = [normalized_auc(steps, np.array([r[key] for r in rows])) for key in ("return_mean", "paired_policy_return_mean")]
         print(
             f"| {run} | {check:.3g} | {mean('return_mean'):.1f} | {mean('policy_return_mean'):.1f} |"
-            f" {mean('paired_policy_return_mean'):.1f} |",
+            f" {mean('paired_policy_return_mean'):.1f} | {auc[0]:.1f} / {auc[1]:.1f} |",
             flush=True,
         )
 
