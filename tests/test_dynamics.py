@@ -238,10 +238,18 @@ def test_beta_nll_in_closed_form(beta):
     th.testing.assert_close(logvar.grad, (1 - err**2 / var) * var**beta / n)
 
 
-@pytest.mark.parametrize("bad", [-0.1, 1.5, float("nan"), True, "1"])
+@pytest.mark.parametrize("bad", [-0.1, 1.5, float("nan"), True, np.bool_(True), "1", np.float32(1.5)])
 def test_nll_beta_is_checked(bad):
     with pytest.raises(ValueError, match=r"dynamics_kwargs: nll_beta must be a number in \[0, 1\]"):
         EnsembleDynamics(3, 2, never_terminates, nll_beta=bad)
+
+
+def test_numpy_scalars_are_numbers():
+    """NumPy's scalars pass the checks as Python's numbers do (a config read with NumPy gives them)."""
+    model = EnsembleDynamics(
+        3, 2, never_terminates, nll_beta=np.float32(0.5), learning_rate=np.float64(1e-3), holdout_ratio=np.float32(0.2)
+    )
+    assert model.nll_beta == 0.5 and isinstance(model.nll_beta, float)
 
 
 def test_nll_beta_trains_the_ensemble_with_its_loss(monkeypatch):

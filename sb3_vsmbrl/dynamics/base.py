@@ -9,6 +9,7 @@ Actions are always in the policy's squashed space [-1, 1]; a model that needs en
 from __future__ import annotations
 
 import abc
+import difflib
 import inspect
 from typing import Any, NamedTuple
 
@@ -131,4 +132,7 @@ def check_kwargs(cls: type, kwargs: dict[str, Any], fixed: tuple[str, ...], hint
     """
     unknown, allowed = unknown_arguments(cls, kwargs, fixed)
     if unknown:
-        raise ValueError(f"dynamics_kwargs: {unknown} are not settings of {cls.__name__}; it takes {allowed}{hint}")
+        close = {name: difflib.get_close_matches(name, allowed, n=1) for name in unknown}
+        guesses = ", ".join(f"{name!r} -> {match[0]!r}" for name, match in close.items() if match)
+        guess = f" (did you mean {guesses}?)" if guesses else ""
+        raise ValueError(f"dynamics_kwargs: {unknown} are not settings of {cls.__name__}{guess}; it takes {allowed}{hint}")

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import numbers
 from typing import Any
 
 import numpy as np
@@ -214,6 +215,11 @@ class ProbabilisticEnsemble(nn.Module):
         return out[:, : self.obs_dim], out[:, self.obs_dim]
 
 
+def _is_real(value: Any) -> bool:
+    """A real number, NumPy's scalars included, that is not a bool (``True`` is not a learning rate)."""
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
+
+
 def gaussian_nll(mean: th.Tensor, logvar: th.Tensor, target: th.Tensor, beta: float = 0.0) -> th.Tensor:
     """(E, b, O) predicted means, log-variances and targets -> (E,) the mean Gaussian NLL, constants dropped; with
     ``beta`` > 0, each element weighted by its predicted variance ** beta, held constant in the gradient (beta-NLL,
@@ -309,9 +315,9 @@ class EnsembleDynamics(OnboardModel):
         aleatoric_noise: bool = False,
         nll_beta: float = 1.0,
     ) -> None:
-        if isinstance(nll_beta, bool) or not isinstance(nll_beta, (int, float)) or not 0.0 <= nll_beta <= 1.0:
+        if not _is_real(nll_beta) or not 0.0 <= nll_beta <= 1.0:
             raise ValueError(f"dynamics_kwargs: nll_beta must be a number in [0, 1], got {nll_beta!r}")
-        if isinstance(holdout_ratio, bool) or not isinstance(holdout_ratio, (int, float)) or not 0.0 < holdout_ratio < 1.0:
+        if not _is_real(holdout_ratio) or not 0.0 < holdout_ratio < 1.0:
             raise ValueError(f"dynamics_kwargs: holdout_ratio must be in (0, 1), got {holdout_ratio!r}")
         integers = dict(
             n_members=n_members,
@@ -329,7 +335,7 @@ class EnsembleDynamics(OnboardModel):
             if not is_int(value) or value < 1:
                 raise ValueError(f"dynamics_kwargs: {name} must be an integer >= 1, got {value!r}")
         for name, number, low_ok in (("learning_rate", learning_rate, False), ("weight_decay", weight_decay, True)):
-            if isinstance(number, bool) or not isinstance(number, (int, float)) or not (number >= 0 if low_ok else number > 0):
+            if not _is_real(number) or not (number >= 0 if low_ok else number > 0):
                 raise ValueError(f"dynamics_kwargs: {name} must be a number {'>= 0' if low_ok else '> 0'}, got {number!r}")
         self.ensemble = ProbabilisticEnsemble(obs_dim, action_dim, n_members, n_elites, hidden_size, n_layers).to(device)
         self.optimizer = th.optim.Adam(
