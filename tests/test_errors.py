@@ -83,9 +83,7 @@ def test_dynamics_kwargs_of_the_wrong_model_are_named():
         VSMBRL("MlpPolicy", "InvertedPendulum-v5", dynamics="simulator", dynamics_kwargs=dict(n_members=7))
     with pytest.raises(ValueError, match=r"dynamics_kwargs: \['hidden'\].*hidden_size"):
         VSMBRL("MlpPolicy", "InvertedPendulum-v5", dynamics_kwargs=dict(hidden=64))
-    with pytest.raises(
-        ValueError, match=r"\['nll_bta'\] are not settings of EnsembleDynamics \(did you mean 'nll_bta' -> 'nll_beta'\?\)"
-    ):
+    with pytest.raises(ValueError, match=r"\['nll_bta'\] are not settings of EnsembleDynamics \(did you mean 'nll_beta'\?\)"):
         VSMBRL("MlpPolicy", "InvertedPendulum-v5", dynamics_kwargs=dict(nll_bta=0.0))
 
 

@@ -11,6 +11,8 @@ from __future__ import annotations
 import abc
 import difflib
 import inspect
+import numbers
+from collections.abc import Iterable
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -107,6 +109,18 @@ def is_int(value: Any) -> bool:
     return not isinstance(value, bool) and isinstance(value, (int, np.integer))
 
 
+def is_real(value: Any) -> bool:
+    """A real-number setting (NumPy's scalars count; a bool does not: ``True`` is not a learning rate)."""
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
+
+
+def did_you_mean(names: Iterable[str], known: Iterable[str]) -> str:
+    """`` (did you mean 'x'?)`` naming the closest of ``known`` to each of ``names`` that has one, or ``""``."""
+    options = sorted(known)
+    matches = [close[0] for name in names if (close := difflib.get_close_matches(name, options, n=1))]
+    return f" (did you mean {', '.join(repr(m) for m in matches)}?)" if matches else ""
+
+
 def unknown_arguments(cls: type, kwargs: dict[str, Any], fixed: tuple[str, ...]) -> tuple[list[str], list[str]]:
     """The keys of ``kwargs`` that ``cls``'s constructor does not take, and the ones it takes (less ``fixed``)."""
     allowed = [name for name in inspect.signature(cls).parameters if name not in fixed]
@@ -132,7 +146,5 @@ def check_kwargs(cls: type, kwargs: dict[str, Any], fixed: tuple[str, ...], hint
     """
     unknown, allowed = unknown_arguments(cls, kwargs, fixed)
     if unknown:
-        close = {name: difflib.get_close_matches(name, allowed, n=1) for name in unknown}
-        guesses = ", ".join(f"{name!r} -> {match[0]!r}" for name, match in close.items() if match)
-        guess = f" (did you mean {guesses}?)" if guesses else ""
+        guess = did_you_mean(unknown, allowed)
         raise ValueError(f"dynamics_kwargs: {unknown} are not settings of {cls.__name__}{guess}; it takes {allowed}{hint}")

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import itertools
 import math
-import numbers
 from typing import Any
 
 import numpy as np
@@ -17,7 +16,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from sb3_vsmbrl.cache import VersionCache
-from sb3_vsmbrl.dynamics.base import ModelStep, OnboardModel, is_int, next_observations, normalising_std
+from sb3_vsmbrl.dynamics.base import ModelStep, OnboardModel, is_int, is_real, next_observations, normalising_std
 from sb3_vsmbrl.envs.termination import TerminationFn
 from sb3_vsmbrl.optim import fused_adam_supported
 
@@ -215,11 +214,6 @@ class ProbabilisticEnsemble(nn.Module):
         return out[:, : self.obs_dim], out[:, self.obs_dim]
 
 
-def _is_real(value: Any) -> bool:
-    """A real number, NumPy's scalars included, that is not a bool (``True`` is not a learning rate)."""
-    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
-
-
 def gaussian_nll(mean: th.Tensor, logvar: th.Tensor, target: th.Tensor, beta: float = 0.0) -> th.Tensor:
     """(E, b, O) predicted means, log-variances and targets -> (E,) the mean Gaussian NLL, constants dropped; with
     ``beta`` > 0, each element weighted by its predicted variance ** beta, held constant in the gradient (beta-NLL,
@@ -315,9 +309,9 @@ class EnsembleDynamics(OnboardModel):
         aleatoric_noise: bool = False,
         nll_beta: float = 1.0,
     ) -> None:
-        if not _is_real(nll_beta) or not 0.0 <= nll_beta <= 1.0:
+        if not is_real(nll_beta) or not 0.0 <= nll_beta <= 1.0:
             raise ValueError(f"dynamics_kwargs: nll_beta must be a number in [0, 1], got {nll_beta!r}")
-        if not _is_real(holdout_ratio) or not 0.0 < holdout_ratio < 1.0:
+        if not is_real(holdout_ratio) or not 0.0 < holdout_ratio < 1.0:
             raise ValueError(f"dynamics_kwargs: holdout_ratio must be in (0, 1), got {holdout_ratio!r}")
         integers = dict(
             n_members=n_members,
@@ -335,7 +329,7 @@ class EnsembleDynamics(OnboardModel):
             if not is_int(value) or value < 1:
                 raise ValueError(f"dynamics_kwargs: {name} must be an integer >= 1, got {value!r}")
         for name, number, low_ok in (("learning_rate", learning_rate, False), ("weight_decay", weight_decay, True)):
-            if not _is_real(number) or not (number >= 0 if low_ok else number > 0):
+            if not is_real(number) or not (number >= 0 if low_ok else number > 0):
                 raise ValueError(f"dynamics_kwargs: {name} must be a number {'>= 0' if low_ok else '> 0'}, got {number!r}")
         self.ensemble = ProbabilisticEnsemble(obs_dim, action_dim, n_members, n_elites, hidden_size, n_layers).to(device)
         self.optimizer = th.optim.Adam(

@@ -3,7 +3,6 @@ by value summation (Raisi et al., "Value Summation: A Novel Scoring Function for
 
 from __future__ import annotations
 
-import difflib
 import inspect
 import math
 import time
@@ -25,7 +24,7 @@ from torch.nn import functional as F
 
 from sb3_vsmbrl.buffers import ImaginedReplayBuffer
 from sb3_vsmbrl.dynamics import DYNAMICS
-from sb3_vsmbrl.dynamics.base import OnboardModel, check_kwargs, is_int, resolved_kwargs
+from sb3_vsmbrl.dynamics.base import OnboardModel, check_kwargs, did_you_mean, is_int, resolved_kwargs
 from sb3_vsmbrl.dynamics.ensemble import EnsembleDynamics, host_reads_free
 from sb3_vsmbrl.dynamics.error import error_horizon, open_loop_error, recent_segments
 from sb3_vsmbrl.envs.decoders import registered_env_ids
@@ -93,8 +92,7 @@ def _check_env_id(env_id: str) -> None:
     known = set(gym.registry) | set(TERMINATION_FNS) | set(registered_env_ids())
     if env_id in known:  # (the sparse ids are registered with Gymnasium on import)
         return
-    close = difflib.get_close_matches(env_id, sorted(known), n=1)
-    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    hint = did_you_mean([env_id], known)
     raise ValueError(f"env_id={env_id!r} is not a registered env id{hint}; leave it None to take the env's own id")
 
 
@@ -1052,8 +1050,7 @@ def _check_load_overrides(cls: type, saved: dict[str, Any], overrides: dict[str,
     known |= {"device", "custom_objects", "print_system_info", "force_reset"}
     for name in overrides:
         if name not in known:
-            close = difflib.get_close_matches(name, sorted(known), n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            hint = did_you_mean([name], known)
             raise ValueError(f"{name}: not a setting of {cls.__name__}{hint}")
     new, old = overrides.get("dynamics_kwargs"), saved.get("dynamics_kwargs")
     # (a dynamics_kwargs that is not a dict gets check_settings' error when the loaded agent is set up)
