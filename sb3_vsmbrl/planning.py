@@ -19,7 +19,7 @@ from typing import NamedTuple
 
 import torch as th
 
-from sb3_vsmbrl.dynamics.base import OnboardModel, is_int
+from sb3_vsmbrl.dynamics.base import OnboardModel, is_int, is_real
 from sb3_vsmbrl.scoring import Scorer, value_sum
 
 # (M, S) observations, (M, A) standard normal noise -> ((M, A) sampled actions, (M, A) mean actions), both in
@@ -165,7 +165,7 @@ def shoot(
     R = int(R)
     if consensus and not include_mean:
         raise ValueError("consensus=True needs include_mean=True: it compares every candidate with the policy's mean one")
-    if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not 0.0 <= margin < float("inf"):
+    if not is_real(margin) or not 0.0 <= margin < float("inf"):
         raise ValueError(f"margin must be a finite number >= 0, got {margin!r}")
     if margin != 0.0 and spread_fn is None:
         raise ValueError(f"margin={margin!r} needs spread_fn: the value uncertainty the margin is measured in")

@@ -220,3 +220,23 @@ def test_load_keeps_the_planner_schedule(tiny, tmp_path):
 def test_the_simulator_on_an_env_it_cannot_copy_names_the_env_first():
     with pytest.raises(ValueError, match=r"Pendulum-v1.*no exact simulator copy"):
         VSMBRL("MlpPolicy", "Pendulum-v1", dynamics="simulator", dynamics_kwargs=dict(n_members=7))
+
+
+def test_numpy_scalars_are_numbers_and_bools_are_not(tiny):
+    """Settings read from an array or a config come as NumPy scalars: each real-number check takes them, no check
+    takes a bool."""
+    model = VSMBRL(
+        "MlpPolicy",
+        "Pendulum-v1",
+        gamma=np.float32(0.9),
+        critic_margin=np.float64(0.5),
+        train_critic_margin=np.int64(1),
+        imagined_horizon=8,
+        imagined_error_bound=np.float32(0.1),
+        **tiny,
+    )
+    assert model.critic_margin == 0.5 and model.imagined_error_bound == pytest.approx(0.1)
+    for name, value in (("gamma", True), ("critic_margin", np.bool_(True)), ("imagined_error_bound", True)):
+        extra = dict(imagined_horizon=8) if name == "imagined_error_bound" else {}
+        with pytest.raises(ValueError, match=name):
+            VSMBRL("MlpPolicy", "Pendulum-v1", **{name: value}, **extra, **tiny)

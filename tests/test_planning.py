@@ -349,6 +349,12 @@ def test_margin_is_checked():
     for include_mean in (True, False):
         with pytest.raises(ValueError, match="spread_fn"):
             shoot(*args, include_mean=include_mean, action_dim=1, margin=1.0)
+    # A NumPy scalar is a number (a margin read from a config or an array); a bool is not.
+    for good in (np.float32(0.5), np.int64(1)):
+        plan = shoot(*args, include_mean=True, action_dim=1, margin=good, spread_fn=abs_action_spread)
+        assert plan.actions.shape == (1, 1)
+    with pytest.raises(ValueError, match="margin"):
+        shoot(*args, include_mean=True, action_dim=1, margin=np.bool_(True), spread_fn=abs_action_spread)
 
 
 class RecordingLogger:

@@ -63,7 +63,7 @@ from stable_baselines3.common.vec_env import (
     unwrap_vec_normalize,
 )
 
-from sb3_vsmbrl.dynamics.base import ModelStep, OnboardModel, check_kwargs
+from sb3_vsmbrl.dynamics.base import ModelStep, OnboardModel, check_kwargs, is_int
 from sb3_vsmbrl.envs.decoders import (
     SUPPORTED_ENV_IDS,
     DecodeFn,
@@ -284,10 +284,10 @@ class SimulatorModel(OnboardModel):
                 f"sparse_mode={sparse_mode!r} is unknown: use one of {list(SIMULATOR_SPARSE_MODES)} "
                 "(a 'cumulative' sparse reward needs the episode's past return, which no on-board model can know)"
             )
-        if isinstance(n_threads, bool) or not isinstance(n_threads, int) or n_threads < 1:
+        if not is_int(n_threads) or n_threads < 1:
             raise ValueError(f"n_threads must be an integer >= 1, got {n_threads!r}")
         self.env_id, self.action_space, self.device, self.sparse_mode = env_id, action_space, th.device(device), sparse_mode
-        self.n_threads = n_threads
+        self.n_threads = int(n_threads)
         self.decoder = decoder
         env = gym.make(self.decoder.base_env_id).unwrapped
         if not isinstance(env, MujocoEnv):

@@ -24,7 +24,7 @@ from torch.nn import functional as F
 
 from sb3_vsmbrl.buffers import ImaginedReplayBuffer
 from sb3_vsmbrl.dynamics import DYNAMICS
-from sb3_vsmbrl.dynamics.base import OnboardModel, check_kwargs, did_you_mean, is_int, resolved_kwargs
+from sb3_vsmbrl.dynamics.base import OnboardModel, check_kwargs, did_you_mean, is_int, is_real, resolved_kwargs
 from sb3_vsmbrl.dynamics.ensemble import EnsembleDynamics, host_reads_free
 from sb3_vsmbrl.dynamics.error import error_horizon, open_loop_error, recent_segments
 from sb3_vsmbrl.envs.decoders import registered_env_ids
@@ -172,7 +172,7 @@ def check_settings(**settings: Any) -> None:
             f"{settings['imagined_buffer_size']}: D1 could never fill a minibatch and no imagined update would run"
         )
     gamma = settings["gamma"]
-    if isinstance(gamma, bool) or not isinstance(gamma, (int, float, np.floating)) or not 0.0 <= gamma < 1.0:
+    if not is_real(gamma) or not 0.0 <= gamma < 1.0:
         raise ValueError(f"gamma must be a number in [0, 1), got {gamma!r}")
     get_scorer(settings["scoring"])
     if settings["dynamics"] not in DYNAMICS:
@@ -181,8 +181,7 @@ def check_settings(**settings: Any) -> None:
         raise ValueError(f"q_reduction={settings['q_reduction']!r} is unknown: use 'min' or 'mean'")
     for name in ("critic_margin", "train_critic_margin"):
         margin = settings[name]
-        number = not isinstance(margin, bool) and isinstance(margin, (int, float, np.integer, np.floating))
-        if not number or not 0.0 <= margin < np.inf:
+        if not is_real(margin) or not 0.0 <= margin < np.inf:
             raise ValueError(f"{name} must be a finite number >= 0, got {margin!r}")
     for name in ("planning", "common_noise"):
         if not isinstance(settings[name], (bool, np.bool_)):
@@ -195,7 +194,7 @@ def check_settings(**settings: Any) -> None:
         raise ValueError("use_sde=True is not supported with planning=True: the planner draws its own Gaussian noise")
     bound = settings["imagined_error_bound"]
     if bound is not None:
-        if isinstance(bound, bool) or not isinstance(bound, (int, float, np.integer, np.floating)) or not 0.0 < bound < np.inf:
+        if not is_real(bound) or not 0.0 < bound < np.inf:
             raise ValueError(f"imagined_error_bound must be None or a finite number > 0, got {bound!r}")
         if settings["imagined_horizon"] is None or settings["imagined_horizon"] <= settings["horizon"]:
             raise ValueError(
