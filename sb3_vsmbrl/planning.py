@@ -107,6 +107,7 @@ def shoot(
     spread_fn: ValueFn | None = None,
     last_step: bool = True,
     score_steps: int | None = None,
+    proposal_scale: float = 1.0,
 ) -> Plan:
     """Shoot ``n_candidates`` trajectories of ``horizon`` steps from each row of ``obs`` and pick the best.
 
@@ -154,6 +155,10 @@ def shoot(
     :param score_steps: K <= H: candidates are scored, checked for validity and compared on their first K + 1 pairs
         s_0..s_K alone, as if the plan had horizon K, and the steps after them only extend the rollout (longer
         imagined trajectories for the imagined buffer); None scores all H + 1
+    :param proposal_scale: c >= 0, the width of the first-action proposals: a_0 = tanh(mu + c sigma eps) with the
+        policy's mean mu and std sigma at s_0 (c = 1, the paper: a_0 drawn from the policy itself; c < 1 keeps the
+        candidates nearer the policy's mean action; 0 makes every candidate's a_0 the mean action). The noise
+        drawn is the same for every c
     """
     B, N, H, A = obs.shape[0], n_candidates, horizon, action_dim
     if score_steps is not None and (not is_int(score_steps) or not 0 <= score_steps <= horizon):
@@ -167,11 +172,15 @@ def shoot(
         raise ValueError("consensus=True needs include_mean=True: it compares every candidate with the policy's mean one")
     if not is_real(margin) or not 0.0 <= margin < float("inf"):
         raise ValueError(f"margin must be a finite number >= 0, got {margin!r}")
+    if not is_real(proposal_scale) or not 0.0 <= proposal_scale < float("inf"):
+        raise ValueError(f"proposal_scale must be a finite number >= 0, got {proposal_scale!r}")
     if margin != 0.0 and spread_fn is None:
         raise ValueError(f"margin={margin!r} needs spread_fn: the value uncertainty the margin is measured in")
     D = model.noise_dim
     # With R == 1 the draws have the shapes (and so the numbers) of a single rollout.
     eps0 = _draw(generator, obs, Bn, 1, N, A)  # (B', 1, N, A) a_0 noise, per candidate, shared by its draws
+    if proposal_scale != 1.0:
+        eps0 = eps0 * proposal_scale  # a_0 ~ tanh(mu + c sigma eps): the policy's Gaussian, c times as wide
     eps = _draw(generator, obs, H, Bn, R, Nc, A)  # (H, B', R, N', A) noise of a_1..a_H
     model_noise = _draw(generator, obs, H + 1, Bn, R, Nc, D) if D > 0 else None  # (H+1, B', R, N', D)
     E = B * R  # pseudo-envs: (env, draw) pairs, each with its N candidates in contiguous rows

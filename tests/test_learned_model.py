@@ -343,6 +343,30 @@ def test_eval_n_trajectories_widens_deterministic_plans_only(tiny, tmp_path):
         VSMBRL.load(tmp_path / "m", eval_n_trajectories=0)
 
 
+def test_eval_proposal_scale_narrows_deterministic_plans_only(tiny, tmp_path):
+    model = VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, **tiny).learn(200)
+    model.save(tmp_path / "m")
+    obs = th.tensor([[0.1, 0.9, -0.4], [1.0, 0.0, 2.0]])
+    at_mean = VSMBRL.load(tmp_path / "m", eval_proposal_scale=0.0).plan(obs, deterministic=True)
+    # c = 0: every candidate's first action is the policy's mean action, so the plan takes it
+    first = at_mean.rollout.actions[0]  # (B, N, A)
+    assert th.allclose(first, at_mean.policy_mean.unsqueeze(1).expand_as(first), atol=1e-6)
+    assert th.allclose(at_mean.actions, at_mean.policy_mean, atol=1e-6)
+    half = VSMBRL.load(tmp_path / "m", eval_proposal_scale=0.5)
+    full = model.plan(obs, deterministic=True)
+    narrow = half.plan(obs, deterministic=True)
+    # the same draws, half as far from the mean before the squashing: |atanh(a_0) - mu| halves
+    mu = th.atanh(full.policy_mean.clamp(-0.999999, 0.999999)).unsqueeze(1)
+    wide_gap = th.atanh(full.rollout.actions[0].clamp(-0.999999, 0.999999)) - mu
+    narrow_gap = th.atanh(narrow.rollout.actions[0].clamp(-0.999999, 0.999999)) - mu
+    assert th.allclose(narrow_gap, 0.5 * wide_gap, atol=1e-3)
+    half._train_generator.set_state(model._train_generator.get_state())
+    a, b = model.plan(obs), half.plan(obs)  # training plans keep the policy's own width
+    assert th.equal(a.actions, b.actions)
+    with pytest.raises(ValueError, match="eval_proposal_scale"):
+        VSMBRL.load(tmp_path / "m", eval_proposal_scale=-1.0)
+
+
 def test_eval_horizon_lengthens_deterministic_plans_only(tiny, tmp_path):
     model = VSMBRL("MlpPolicy", "Pendulum-v1", seed=0, **tiny).learn(200)
     model.save(tmp_path / "m")

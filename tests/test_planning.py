@@ -341,6 +341,25 @@ def test_margin_takes_another_candidate_only_by_more_than_the_spread(case, inclu
         assert (plan.best == 0).all() and th.equal(plan.actions, th.full((4, 1), reference))
 
 
+@pytest.mark.parametrize("scale", [0.0, 0.25, 1.0, 3.0])
+def test_proposal_scale_widens_the_first_action_noise_alone(scale):
+    B, N, H = 2, 4, 2
+    args = (th.zeros(B, 1), NoisyModel(), noise_policy, critic, value_sum, N, H, 0.9)
+
+    def run(c):
+        return shoot(*args, th.Generator().manual_seed(0), action_dim=1, common_noise=False, proposal_scale=c)
+
+    base, scaled = run(1.0), run(scale)
+    # noise_policy samples its noise: a_0 is the drawn noise times c, every later draw is the same numbers.
+    assert th.allclose(scaled.rollout.actions[0], scale * base.rollout.actions[0])
+    assert th.equal(scaled.rollout.actions[1:], base.rollout.actions[1:])
+    with pytest.raises(ValueError, match="proposal_scale"):
+        run(-0.5)
+    for bad in (float("nan"), float("inf"), True):
+        with pytest.raises(ValueError, match="proposal_scale"):
+            run(bad)
+
+
 def test_margin_is_checked():
     args = (th.zeros(1, 1), LinearModel(), fixed_policy, critic, value_sum, 5, 1, 0.9)
     for bad in (-0.1, float("nan"), float("inf"), True, "1"):

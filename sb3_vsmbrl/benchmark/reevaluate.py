@@ -32,6 +32,7 @@ __all__ = ["ACTING_SETTINGS", "FIELDS", "checkpoints", "main", "reevaluate_run"]
 ACTING_SETTINGS = (
     "eval_n_trajectories",
     "eval_horizon",
+    "eval_proposal_scale",
     "consensus_draws",
     "critic_margin",
     "n_trajectories",

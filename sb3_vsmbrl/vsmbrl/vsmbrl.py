@@ -122,6 +122,7 @@ SETTINGS = (
     "train_critic_margin",
     "eval_n_trajectories",
     "eval_horizon",
+    "eval_proposal_scale",
     "imagined_horizon",
     "imagined_error_bound",
     "dynamics_kwargs",
@@ -192,6 +193,9 @@ def check_settings(**settings: Any) -> None:
         raise ValueError(f"env_id must be a registered env id (a str) or None, got {settings['env_id']!r}")
     if settings["planning"] and settings["use_sde"]:
         raise ValueError("use_sde=True is not supported with planning=True: the planner draws its own Gaussian noise")
+    scale = settings["eval_proposal_scale"]
+    if scale is not None and (not is_real(scale) or not 0.0 <= scale < np.inf):
+        raise ValueError(f"eval_proposal_scale must be None or a finite number >= 0, got {scale!r}")
     bound = settings["imagined_error_bound"]
     if bound is not None:
         if not is_real(bound) or not 0.0 < bound < np.inf:
@@ -293,6 +297,12 @@ class VSMBRL(SAC):
         docs/benchmarks.md's latency grid) and changes nothing of how it learns. Once set, it takes precedence over
         ``horizon`` for deterministic plans (``load(path, horizon=8)`` then changes only the training plans).
         Opt-in; measured in docs/benchmarks.md
+    :param eval_proposal_scale: c >= 0, the width of a deterministic plan's first-action proposals (evaluation,
+        deployment): a_0 = tanh(mu + c sigma eps), with the policy's mean mu and std sigma at the observation; None
+        (the paper) samples a_0 from the policy itself (c = 1). Below 1 the candidates stay nearer the policy's mean
+        action, candidate 0; 0 makes the plan the actor's mean action. Training plans keep the policy's own width,
+        so ``VSMBRL.load(path, eval_proposal_scale=0.25)`` changes how a trained agent acts and nothing of how it
+        learns. Opt-in; measured in docs/benchmarks.md
     :param termination_fn: ``(obs, actions, next_obs) -> bool tensor`` for learned-model rollouts; None looks the
         env id up in :mod:`sb3_vsmbrl.envs.termination`
     :param env_id: registered id of the env, used to pick the termination function and the simulator; inferred
@@ -347,6 +357,7 @@ class VSMBRL(SAC):
         train_critic_margin: float = 0.0,
         eval_n_trajectories: int | None = None,
         eval_horizon: int | None = None,
+        eval_proposal_scale: float | None = None,
         imagined_horizon: int | None = None,
         imagined_error_bound: float | None = None,
         termination_fn: TerminationFn | None = None,
@@ -426,6 +437,7 @@ class VSMBRL(SAC):
         self.train_critic_margin = train_critic_margin
         self.eval_n_trajectories = eval_n_trajectories
         self.eval_horizon = eval_horizon
+        self.eval_proposal_scale = eval_proposal_scale
         self.imagined_horizon = imagined_horizon
         self.imagined_error_bound = imagined_error_bound
         self.termination_fn = termination_fn
@@ -582,6 +594,9 @@ class VSMBRL(SAC):
             n_candidates = self.eval_n_trajectories
         if deterministic and self.eval_horizon is not None:
             horizon = self.eval_horizon
+        proposal_scale = 1.0
+        if deterministic and self.eval_proposal_scale is not None:
+            proposal_scale = float(self.eval_proposal_scale)
         if self._collecting and not deterministic and self.rollout_horizon > self.horizon:
             horizon, score_steps = self.rollout_horizon, self.horizon  # D1 gets the longer rollout
         return shoot(
@@ -605,6 +620,7 @@ class VSMBRL(SAC):
             spread_fn=spread_fn,
             last_step=self._collecting or reads_rewards(self.scorer),
             score_steps=score_steps,
+            proposal_scale=proposal_scale,
         )
 
     @property
