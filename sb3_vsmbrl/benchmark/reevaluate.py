@@ -2,14 +2,14 @@
 --checkpoints`` run saved again, under other planner settings, on the same episodes.
 
 A setting that only changes how a trained VSMBRL acts (:data:`ACTING_SETTINGS`: ``eval_n_trajectories``,
-``eval_horizon``, ``eval_proposal_scale``, ``consensus_draws``, ``critic_margin``, ``n_trajectories``, ``horizon``, ``scoring``, ``q_reduction``,
-``common_noise``) can be compared on identical training this way: every checkpoint is loaded once per variant
-(``VSMBRL.load(zip, **overrides)``), and every variant, the saved settings ("planner") and the actor alone ("actor")
-play the same episodes (the same evaluation env seed for all of them at a checkpoint). One ``reevaluate.csv`` per
-run folder: a row per (checkpoint, variant); a later call replaces the rows it evaluates again and keeps the others.
-The "planner" and "actor" rows of a checkpoint are not played again when the file already holds them for the same
-number of episodes and the checkpoint is not newer than the file (a variant's name may be given new overrides, so
-variants are always played).
+``eval_horizon``, ``eval_proposal_scale``, ``consensus_draws``, ``critic_margin``, ``n_trajectories``, ``horizon``,
+``scoring``, ``q_reduction``, ``common_noise``) can be compared on identical training this way: every checkpoint is
+loaded once per variant (``VSMBRL.load(zip, **overrides)``), and every variant, the saved settings ("planner") and the
+actor alone ("actor") play the same episodes (the same evaluation env seed for all of them at a checkpoint). One
+``reevaluate.csv`` per run folder: a row per (checkpoint, variant); a later call replaces the rows it evaluates again
+and keeps the others. The "planner" and "actor" rows of a checkpoint are not played again when the file already holds
+them for the same number of episodes and the checkpoint is not newer than the file (a variant's name may be given new
+overrides, so variants are always played).
 """
 
 from __future__ import annotations
